@@ -1,0 +1,1 @@
+"""From images to verified matches: features, pairing, matching, two-view geometry."""

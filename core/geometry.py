@@ -1,0 +1,90 @@
+"""Small batched geometry helpers shared by every stage.
+
+All functions accept a leading batch shape, so callers never loop over
+cameras, pairs or triplets in Python.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v]x for v of shape (..., 3): the matrix with [v]x w = v x w."""
+    v = np.asarray(v, dtype=float)
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+def vex(m: np.ndarray) -> np.ndarray:
+    """The vector of the skew part of m (..., 3, 3), the inverse of `skew`."""
+    a = 0.5 * (m - np.swapaxes(m, -1, -2))
+    return np.stack([a[..., 2, 1], a[..., 0, 2], a[..., 1, 0]], axis=-1)
+
+
+def project_to_so3(m: np.ndarray) -> np.ndarray:
+    """Nearest rotation (Frobenius) to each 3x3 matrix in m (..., 3, 3)."""
+    u, _, vt = np.linalg.svd(m)
+    d = np.sign(np.linalg.det(u @ vt))
+    d = np.where(d == 0, 1.0, d)
+    u = u.copy()
+    u[..., :, 2] *= d[..., None]
+    return u @ vt
+
+
+def rotation_angle_deg(r: np.ndarray) -> np.ndarray:
+    """Rotation angle of each rotation matrix r (..., 3, 3), in degrees."""
+    c = np.clip((np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    return np.degrees(np.arccos(c))
+
+
+def rotation_about(axis: np.ndarray, angle: np.ndarray | float) -> np.ndarray:
+    """Rodrigues: rotations by `angle` (radians) about unit `axis` (..., 3)."""
+    axis = np.asarray(axis, dtype=float)
+    axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    angle = np.asarray(angle, dtype=float)[..., None, None]
+    k = skew(axis)
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+
+
+def homogeneous(x: np.ndarray) -> np.ndarray:
+    """Append a 1 to the last axis."""
+    return np.concatenate([x, np.ones(x.shape[:-1] + (1,))], axis=-1)
+
+
+def dehomogenise(x: np.ndarray) -> np.ndarray:
+    """Divide by the last coordinate and drop it."""
+    return x[..., :-1] / x[..., -1:]
+
+
+def unit_frobenius(m: np.ndarray) -> np.ndarray:
+    """Scale each 3x3 block (..., 3, 3) to unit Frobenius norm (zero blocks stay zero)."""
+    n = np.linalg.norm(m, axis=(-2, -1), keepdims=True)
+    return np.divide(m, n, out=np.zeros_like(m), where=n > 0)
+
+
+def projection_from_pose(K: np.ndarray, R: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """P = K R [I | -C] for camera-from-world rotation R and centre C (batched)."""
+    Rt = np.concatenate([R, -(R @ C[..., None])], axis=-1)
+    return K @ Rt
+
+
+def fundamental_from_cameras(Pi: np.ndarray, Pj: np.ndarray) -> np.ndarray:
+    """F with x_i^T F x_j = 0 for two finite cameras (batched, 3x4 each).
+
+    F = [e_i]x P_i P_j^+ where e_i = P_i C_j is the epipole of camera j in image i.
+    """
+    Cj = camera_centre(Pj)
+    ei = np.einsum("...ab,...b->...a", Pi, Cj)
+    Pj_pinv = np.linalg.pinv(Pj)
+    return skew(ei) @ Pi @ Pj_pinv
+
+
+def camera_centre(P: np.ndarray) -> np.ndarray:
+    """Homogeneous centre (null vector) of each camera P (..., 3, 4)."""
+    _, _, vt = np.linalg.svd(P)
+    return vt[..., -1, :]
+

@@ -1,0 +1,1 @@
+"""The viewing graph, point tracks and the triplet cover."""

@@ -1,0 +1,332 @@
+"""The triplet cover of the viewing graph (paper section 5.2).
+
+Candidates are the triangles of a union of edge-disjoint minimum spanning
+trees of the viewing graph (edge weight 1 / inliers). Each triplet gets its
+collinearity measures and an error score from a short ADMM on that triplet
+alone. Then, by method:
+
+- VC keeps collinear triplets (they get virtual cameras later);
+- GPSFM / GESFM drop them, as the reference does;
+- R4 uses the consecutive triplets (i-1, i, i+1) of the sequence.
+
+A disconnected cover is joined by shortest paths through the full cover
+(all triangles of the viewing graph) instead of keeping only the largest
+component, and superfluous triplets are pruned worst first while every
+camera stays covered and the triplet graph stays connected.
+
+`TripletCover` records every triplet that was considered, with its measures
+and the reason it was kept or dropped, so the GUI can show why.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
+
+from ..averaging.admm import AveragingOptions, average
+from ..averaging.nview import PairBlocks
+from ..recovery.stitch import triplet_adjacency
+from .collinearity import angle_cos, epipole_ratio, pseudo_intrinsics, triplet_epipoles
+from .viewgraph import ViewGraph
+
+METHODS = ("vc", "r4", "gpsfm", "gesfm")
+
+
+@dataclass(frozen=True)
+class CoverOptions:
+    """How the cover is built. Thresholds default to the reference values."""
+
+    n_trees_f: int = 5  # edge-disjoint spanning trees for fundamental matrices
+    n_trees_e: int = 8  # essential matrices are less constrained per triplet: use more
+    epipole_threshold: float = 0.03  # collinear when the epipole ratio is below this
+    angle_cos_threshold: float = 0.985  # collinear when max |cos| is at least this (about 10 deg)
+    error_iterations: int = 20  # short single-triplet ADMM for the error score
+    prune: str = "bad"  # none | bad (drop triplets above max_error) | all (a minimal cover)
+    max_error: float = 0.3  # relative tensor change a triplet needs to become consistent
+    full_cover_max_edges: int = 20000  # above this, the full cover is a wider tree union
+    sequence_order: bool = True  # R4: images are a sequence in their given order
+
+
+@dataclass
+class TripletCover:
+    """Every triplet considered, its measures, and whether (and why) it is in the cover."""
+
+    n_images: int
+    method: str
+    triplets: np.ndarray  # (m, 3) sorted image ids
+    source: list[str]  # 'tree union', 'full cover', 'sequence'
+    epipole_ratio: np.ndarray  # (m,)
+    angle_cos: np.ndarray  # (m,)
+    collinear: np.ndarray  # (m,) bool
+    error: np.ndarray  # (m,) single-triplet ADMM score (NaN: not in the cover, not scored)
+    kept: np.ndarray  # (m,) bool
+    reason: list[str]  # why kept or dropped
+    candidate_edges: np.ndarray  # (E, 2) the union of spanning trees
+    options: CoverOptions = field(default_factory=CoverOptions)
+    decision: dict = field(default_factory=dict)  # method auto: what it picked and why
+
+    @property
+    def kept_triplets(self) -> np.ndarray:
+        return self.triplets[self.kept]
+
+    def covered_images(self) -> np.ndarray:
+        return np.unique(self.kept_triplets) if self.kept.any() else np.zeros(0, int)
+
+    def summary(self) -> dict:
+        return {
+            "total": int(self.kept.sum()),
+            "collinear": int((self.kept & self.collinear).sum()),
+            "considered": int(len(self.triplets)),
+            "covered_images": int(len(self.covered_images())),
+        }
+
+
+# ---------------------------------------------------------------------------
+# graph helpers
+
+
+def spanning_tree_union(pairs: np.ndarray, weights: np.ndarray, n: int, k: int) -> np.ndarray:
+    """Indices of the edges in the union of k edge-disjoint minimum spanning forests."""
+    remaining = np.ones(len(pairs), bool)
+    chosen = np.zeros(len(pairs), bool)
+    lookup = {(int(i), int(j)): p for p, (i, j) in enumerate(pairs)}
+    for _ in range(k):
+        idx = np.flatnonzero(remaining)
+        if len(idx) == 0:
+            break
+        g = coo_matrix((weights[idx], (pairs[idx, 0], pairs[idx, 1])), shape=(n, n)).tocsr()
+        t = minimum_spanning_tree(g).tocoo()
+        if t.nnz == 0:
+            break
+        sel = np.array([lookup[(min(a, b), max(a, b))] for a, b in zip(t.row, t.col)])
+        chosen[sel] = True
+        remaining[sel] = False
+    return np.flatnonzero(chosen)
+
+
+def triangles(pairs: np.ndarray, n: int) -> np.ndarray:
+    """All triangles (i < j < k) of an undirected graph given by its edges (i < j)."""
+    if len(pairs) == 0:
+        return np.zeros((0, 3), int)
+    e = np.unique(np.sort(pairs, axis=1), axis=0)
+    order = np.argsort(e[:, 0], kind="stable")
+    e = e[order]
+    start = np.searchsorted(e[:, 0], np.arange(n + 1))
+    # paths i -> j -> k along increasing ids
+    cnt = start[e[:, 1] + 1] - start[e[:, 1]]
+    first = np.repeat(np.arange(len(e)), cnt)
+    off = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    second = np.repeat(start[e[:, 1]], cnt) + off
+    i, j, k = e[first, 0], e[first, 1], e[second, 1]
+    key = e[:, 0].astype(np.int64) * n + e[:, 1]
+    skey = np.sort(key)
+    q = i.astype(np.int64) * n + k
+    pos = np.minimum(np.searchsorted(skey, q), len(skey) - 1)
+    ok = skey[pos] == q
+    return np.stack([i[ok], j[ok], k[ok]], axis=1)
+
+
+def _triplet_graph(triplets: np.ndarray, n: int):
+    m = len(triplets)
+    u, v = triplet_adjacency(triplets, n)
+    return coo_matrix((np.ones(len(u)), (u, v)), shape=(m, m)).tocsr()
+
+
+# ---------------------------------------------------------------------------
+# measures
+
+
+def measure_triplets(graph: ViewGraph, triplets: np.ndarray, options: CoverOptions):
+    """Collinearity measures and collinear flag of sorted triplets of real images."""
+    B = PairBlocks(graph.n_images, graph.pairs, graph.F)
+    tp = B.triplet_pair_index(triplets)
+    e = triplet_epipoles(graph.F, tp)
+    pp = graph.principal_points[triplets]
+    ratio = epipole_ratio(e, pp)
+    K = graph.K if graph.K is not None else pseudo_intrinsics(graph.sizes, graph.principal_points)
+    cos = angle_cos(e, np.linalg.inv(K)[triplets])
+    collinear = (cos >= options.angle_cos_threshold)
+    if not graph.calibrated:
+        collinear |= ratio < options.epipole_threshold
+    return ratio, cos, collinear
+
+
+def triplet_errors(blocks: PairBlocks, triplets: np.ndarray, method: str, iterations: int) -> np.ndarray:
+    """Error score of each triplet alone: how far a short ADMM must move its tensors."""
+    m = len(triplets)
+    if m == 0:
+        return np.zeros(0)
+    tp = blocks.triplet_pair_index(triplets)
+    k = np.arange(m)
+    pairs = np.concatenate([np.stack([3 * k, 3 * k + 1], 1), np.stack([3 * k, 3 * k + 2], 1), np.stack([3 * k + 1, 3 * k + 2], 1)])
+    own = PairBlocks(3 * m, pairs, np.concatenate([blocks.blocks[tp[:, 0]], blocks.blocks[tp[:, 1]], blocks.blocks[tp[:, 2]]]))
+    local = np.stack([3 * k, 3 * k + 1, 3 * k + 2], 1)
+    res = average(own, local, method, AveragingOptions(max_iterations=iterations, tolerance=0.0))
+    return res.triplet_residual
+
+
+# ---------------------------------------------------------------------------
+# cover construction
+
+
+def _connect(kept: np.ndarray, allowed: np.ndarray, adj, triplets: np.ndarray, n: int, reason: list[str]) -> np.ndarray:
+    """Join the kept triplets' components (and uncovered cameras) by shortest paths through `allowed`.
+
+    Each round grows the largest component along the shortest path (in
+    triplet-graph hops) to the nearest other component or to a triplet that
+    covers a camera nothing covers yet. Components that no path reaches stay
+    apart: they become separate models.
+    """
+    kept = kept.copy()
+    allowed = allowed | kept
+    sub = adj.multiply(allowed[:, None]).multiply(allowed[None, :]).tocsr()
+    while kept.any():
+        k_adj = adj.multiply(kept[:, None]).multiply(kept[None, :]).tocsr()
+        _, lab = connected_components(k_adj, directed=False)
+        main = np.bincount(lab[kept]).argmax()
+        in_main = kept & (lab == main)
+        covered = np.zeros(n, bool)
+        covered[triplets[kept].ravel()] = True
+        target = (kept & ~in_main) | (allowed & ~kept & ~np.all(covered[triplets], axis=1))
+        if not target.any():
+            break
+        dist, pred, _ = dijkstra(sub, directed=False, indices=np.flatnonzero(in_main), unweighted=True,
+                              min_only=True, return_predecessors=True)
+        reach = np.flatnonzero(target & np.isfinite(dist))
+        if len(reach) == 0:
+            break
+        v = reach[np.argmin(dist[reach])]
+        while v >= 0 and not in_main[v]:
+            if not kept[v]:
+                kept[v] = True
+                reason[v] = "kept: joins the cover (shortest path through the full cover)"
+            v = pred[v]
+    return kept
+
+
+def _prune(kept: np.ndarray, order: np.ndarray, triplets: np.ndarray, n: int, adj) -> np.ndarray:
+    """Drop the triplets in `order` (worst first) whose removal keeps coverage and connectivity."""
+    kept = kept.copy()
+    cover_count = np.bincount(triplets[kept].ravel(), minlength=n)
+    adj = adj.tocsr()
+    for v in order:
+        if not kept[v]:
+            continue
+        cams = triplets[v]
+        if np.any(cover_count[cams] <= 1):
+            continue
+        nb = adj.indices[adj.indptr[v]:adj.indptr[v + 1]]
+        nb = nb[kept[nb]]
+        if len(nb) == 0:
+            continue
+        kept[v] = False
+        if not _still_connected(kept, nb, adj):
+            kept[v] = True
+            continue
+        cover_count[cams] -= 1
+    return kept
+
+
+def _still_connected(kept: np.ndarray, nb: np.ndarray, adj) -> bool:
+    """Whether the kept neighbours `nb` of a removed triplet still reach each other."""
+    if len(nb) <= 1:
+        return True
+    sub = adj[nb][:, nb]
+    if connected_components(sub, directed=False)[0] == 1:  # fast local check
+        return True
+    k_adj = adj.multiply(kept[:, None]).multiply(kept[None, :]).tocsr()
+    _, lab = connected_components(k_adj, directed=False)
+    return len(np.unique(lab[nb])) == 1
+
+
+def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOptions(), progress=None) -> TripletCover:
+    """The triplet cover for `method` (vc, r4, gpsfm or gesfm); see the module docstring."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}")
+    n = graph.n_images
+    calibrated = graph.calibrated
+    w = 1.0 / np.maximum(graph.n_inliers, 1)
+    k = options.n_trees_e if calibrated else options.n_trees_f
+    cand_edges = spanning_tree_union(graph.pairs, w, n, k)
+    cand = triangles(graph.pairs[cand_edges], n)
+    if len(graph.pairs) > options.full_cover_max_edges:
+        full = triangles(graph.pairs[spanning_tree_union(graph.pairs, w, n, 3 * k)], n)
+    else:
+        full = triangles(graph.pairs, n)
+    seq = np.zeros((0, 3), int)
+    if method == "r4":
+        seq = np.stack([np.arange(n - 2), np.arange(1, n - 1), np.arange(2, n)], 1) if n >= 3 else seq
+        pb = PairBlocks(n, graph.pairs, graph.F)
+        seq = seq[(pb.index(seq[:, 0], seq[:, 1]) >= 0) & (pb.index(seq[:, 0], seq[:, 2]) >= 0) & (pb.index(seq[:, 1], seq[:, 2]) >= 0)]
+    allt = np.unique(np.concatenate([seq, cand, full]), axis=0) if (len(cand) + len(full) + len(seq)) else np.zeros((0, 3), int)
+    if len(allt) == 0:
+        return _empty(graph, method, options, graph.pairs[cand_edges])
+
+    def member(a, b):
+        if len(b) == 0:
+            return np.zeros(len(a), bool)
+        ka = a[:, 0] * n * n + a[:, 1] * n + a[:, 2]
+        kb = np.sort(b[:, 0] * n * n + b[:, 1] * n + b[:, 2])
+        p = np.minimum(np.searchsorted(kb, ka), len(kb) - 1)
+        return kb[p] == ka
+
+    in_seq, in_cand = member(allt, seq), member(allt, cand)
+    source = ["sequence" if s else "tree union" if c else "full cover" for s, c in zip(in_seq, in_cand)]
+    if progress:
+        progress(0.2, f"{len(cand)} candidate triplets, {len(allt)} in the full cover")
+    ratio, cos, collinear = measure_triplets(graph, allt, options)
+    avg_method = {"vc": "gesfm" if calibrated else "gpsfm", "gpsfm": "gpsfm", "gesfm": "gesfm",
+                  "r4": "r4e" if calibrated else "r4f"}[method]
+    adj = _triplet_graph(allt, n)
+    reason = ["dropped: not needed" for _ in range(len(allt))]
+    if method == "r4":
+        kept = in_seq.copy()
+        for v in np.flatnonzero(kept):
+            reason[v] = "kept: consecutive triplet of the sequence"
+        allowed = np.ones(len(allt), bool)
+    else:
+        kept = in_cand.copy()
+        allowed = np.ones(len(allt), bool)
+        if method in ("gpsfm", "gesfm"):
+            for v in np.flatnonzero(collinear):
+                reason[v] = "dropped: collinear (the reference filters collinear triplets)"
+            kept &= ~collinear
+            allowed = ~collinear
+        for v in np.flatnonzero(kept):
+            reason[v] = "kept: candidate (triangle of the spanning-tree union)"
+    kept = _connect(kept, allowed, adj, allt, n, reason)
+    if method in ("gpsfm", "gesfm") and kept.any():
+        k_adj = adj.multiply(kept[:, None]).multiply(kept[None, :]).tocsr()
+        _, lab = connected_components(k_adj, directed=False)
+        main = np.bincount(lab[kept]).argmax()
+        for v in np.flatnonzero(kept & (lab != main)):
+            reason[v] = "dropped: outside the largest connected component"
+        kept &= lab == main
+    # error scores for the cover's triplets only: the full cover can be far larger
+    if progress:
+        progress(0.5, "triplet error scores")
+    blocks = PairBlocks(n, graph.pairs, graph.tensors()).unit_frobenius()
+    error = np.full(len(allt), np.nan)
+    error[kept] = triplet_errors(blocks, allt[kept], avg_method, options.error_iterations)
+    if options.prune != "none" and method != "r4":
+        order = np.flatnonzero(kept)[np.argsort(-error[kept])]
+        if options.prune == "bad":
+            order = order[error[order] > options.max_error]
+            why = f"pruned: error {{:.3f}} above {options.max_error}"
+        else:
+            why = "pruned: superfluous (error {:.3f})"
+        kept2 = _prune(kept, order, allt, n, adj)
+        for v in np.flatnonzero(kept & ~kept2):
+            reason[v] = why.format(error[v])
+        kept = kept2
+    return TripletCover(n, method, allt, source, ratio, cos, collinear, error, kept, reason,
+                        graph.pairs[cand_edges], options)
+
+
+def _empty(graph, method, options, edges) -> TripletCover:
+    z = np.zeros(0)
+    return TripletCover(graph.n_images, method, np.zeros((0, 3), int), [], z, z, z.astype(bool), z,
+                        z.astype(bool), [], edges, options)

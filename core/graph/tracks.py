@@ -1,0 +1,133 @@
+"""Point tracks: union-find over the pairwise inlier matches.
+
+A track is one scene point seen in several images. Tracks that would use two
+different keypoints of the same image are inconsistent (a wrong match
+somewhere) and are rejected whole.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from .viewgraph import ViewGraph
+
+
+@dataclass
+class Tracks:
+    """Observations sorted by track: track id, image id, keypoint id and pixel position."""
+
+    track: np.ndarray  # (N_obs,) int, 0..n_tracks-1
+    image: np.ndarray  # (N_obs,) int
+    keypoint: np.ndarray  # (N_obs,) int, index into the image's keypoints
+    xy: np.ndarray  # (N_obs, 2) float pixels
+    n_tracks: int
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return np.bincount(self.track, minlength=self.n_tracks)
+
+    def select(self, keep_tracks: np.ndarray) -> "Tracks":
+        """Keep the tracks flagged in the boolean mask `keep_tracks`, renumbered."""
+        remap = -np.ones(self.n_tracks, dtype=int)
+        remap[keep_tracks] = np.arange(int(np.count_nonzero(keep_tracks)))
+        m = remap[self.track] >= 0
+        return Tracks(remap[self.track[m]], self.image[m], self.keypoint[m], self.xy[m], int(np.count_nonzero(keep_tracks)))
+
+    def restrict_images(self, images: np.ndarray, min_length: int = 2) -> "Tracks":
+        """Drop observations outside `images` (a boolean mask over images), then short tracks."""
+        m = images[self.image]
+        t = Tracks(self.track[m], self.image[m], self.keypoint[m], self.xy[m], self.n_tracks)
+        return t.select(t.lengths >= min_length)
+
+    def visibility(self, n_images: int) -> np.ndarray:
+        """Dense (n_images, n_tracks) observation index, -1 where not seen."""
+        v = -np.ones((n_images, self.n_tracks), dtype=int)
+        v[self.image, self.track] = np.arange(len(self.track))
+        return v
+
+
+def build_tracks(graph: ViewGraph, min_length: int = 2) -> Tracks:
+    """Union-find (connected components) over every pair's inlier matches."""
+    offsets = np.concatenate([[0], np.cumsum([len(k) for k in graph.keypoints])])
+    n_nodes = int(offsets[-1])
+    if n_nodes == 0 or len(graph.pairs) == 0:
+        return Tracks(*(np.zeros(0, dtype=int) for _ in range(3)), np.zeros((0, 2)), 0)
+    a_parts, b_parts = [], []
+    for (i, j), m in zip(graph.pairs, graph.inliers):
+        if len(m):
+            a_parts.append(offsets[i] + m[:, 0])
+            b_parts.append(offsets[j] + m[:, 1])
+    if not a_parts:
+        return Tracks(*(np.zeros(0, dtype=int) for _ in range(3)), np.zeros((0, 2)), 0)
+    a, b = np.concatenate(a_parts), np.concatenate(b_parts)
+    adj = coo_matrix((np.ones(len(a)), (a, b)), shape=(n_nodes, n_nodes))
+    _, label = connected_components(adj, directed=False)
+    used = np.zeros(n_nodes, dtype=bool)
+    used[a] = True
+    used[b] = True
+    nodes = np.flatnonzero(used)
+    image = np.searchsorted(offsets, nodes, side="right") - 1
+    comp = label[nodes]
+    # A component is a valid track if no image appears twice in it.
+    key = comp.astype(np.int64) * graph.n_images + image
+    uniq_key = np.unique(key)
+    per_comp = np.bincount(uniq_key // graph.n_images, minlength=label.max() + 1)
+    size = np.bincount(comp, minlength=label.max() + 1)
+    good = (per_comp == size) & (size >= min_length)
+    m = good[comp]
+    nodes, image, comp = nodes[m], image[m], comp[m]
+    ids, track = np.unique(comp, return_inverse=True)
+    order = np.lexsort((image, track))
+    nodes, image, track = nodes[order], image[order], track[order]
+    keypoint = nodes - offsets[image]
+    xy = np.concatenate(graph.keypoints)[nodes] if n_nodes else np.zeros((0, 2))
+    return Tracks(track, image, keypoint, xy, len(ids))
+
+
+def triplet_correspondences(tracks: Tracks, triplets: np.ndarray, max_per_triplet: int = 300,
+                            seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """3-view correspondences of each triplet: tracks seen in all three of its images.
+
+    Returns owner (k,) triplet index and obs (k, 3) observation indices (into
+    the track arrays) for images (a, b, c) of each sorted triplet. At most
+    `max_per_triplet` tracks per triplet, picked at random (seeded). Uses a
+    sorted (image, track) key index, so no dense visibility matrix is built.
+    """
+    t = np.sort(np.asarray(triplets, int), axis=1)
+    T = max(tracks.n_tracks, 1)
+    key = tracks.image.astype(np.int64) * T + tracks.track
+    order = np.argsort(key)
+    skey = key[order]
+    # candidate tracks of a triplet: the tracks of its first image
+    first_obs_by_image = np.searchsorted(skey, np.arange(t.max() + 2 if len(t) else 1, dtype=np.int64) * T)
+    starts = first_obs_by_image[t[:, 0]]
+    ends = first_obs_by_image[t[:, 0] + 1]
+    counts = ends - starts
+    owner = np.repeat(np.arange(len(t)), counts)
+    pos = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(starts, counts)
+    obs_a = order[pos]
+    trk = tracks.track[obs_a]
+
+    def lookup(img):
+        k = img.astype(np.int64) * T + trk
+        p = np.minimum(np.searchsorted(skey, k), len(skey) - 1)
+        hit = skey[p] == k
+        return np.where(hit, order[p], -1)
+
+    obs_b = lookup(t[owner, 1])
+    obs_c = lookup(t[owner, 2])
+    ok = (obs_b >= 0) & (obs_c >= 0)
+    owner, obs = owner[ok], np.stack([obs_a[ok], obs_b[ok], obs_c[ok]], axis=1)
+    if max_per_triplet and len(owner):
+        rng = np.random.default_rng(seed)
+        r = rng.random(len(owner))
+        o = np.lexsort((r, owner))
+        owner, obs = owner[o], obs[o]
+        first = np.searchsorted(owner, owner, side="left")
+        keep = (np.arange(len(owner)) - first) < max_per_triplet
+        owner, obs = owner[keep], obs[keep]
+    return owner, obs

@@ -1,0 +1,1 @@
+"""Cameras from consistent triplets, stitching into one frame, and triangulation."""

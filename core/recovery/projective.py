@@ -1,0 +1,162 @@
+"""Projective cameras from consistent triplet matrices.
+
+General position (rank 6): write the triplet matrix as F = X X^T - Y Y^T
+from its eigenpairs, then as F = U V^T + V U^T with U = (X + Y')/sqrt2,
+V = (X - Y')/sqrt2, where Y' pairs and signs the columns of Y. Each camera is
+P_i = V_i^-T [I | -t_i] with [t_i]x the skew part of V_i^-1 U_i. All 6
+pairings times 8 sign patterns (which include swapping the roles of U and V)
+are tried at once, and the one that best reproduces F is kept: with noise the
+choice matters.
+
+Collinear (rank 4, paper section 4.1.2): the middle camera is [I | 0], the
+first is [[e_a]x F_ab | e_a], and the third is [[e_c]x F_cb | 0] + e_c a^T,
+whose free a in R^4 is fixed by least squares from 3-view correspondences.
+"""
+
+from __future__ import annotations
+
+from itertools import permutations
+
+import numpy as np
+
+from ..geometry import skew, vex
+
+_PERMS = np.array(list(permutations(range(3))))  # (6, 3)
+_SIGNS = np.array([[1 - 2 * ((k >> b) & 1) for b in range(3)] for k in range(8)], float)  # (8, 3)
+
+
+def _reproduce(V: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Upper blocks (ab, ac, bc) of the triplet matrix of cameras (V, t) (..., 3, 3[, 3])."""
+    idx = ((0, 1), (0, 2), (1, 2))
+    out = []
+    for a, b in idx:
+        out.append(V[..., a, :, :] @ skew(t[..., a, :] - t[..., b, :]) @ np.swapaxes(V[..., b, :, :], -1, -2))
+    return np.stack(out, axis=-3)
+
+
+def _relative_fit(B: np.ndarray, Bhat: np.ndarray) -> np.ndarray:
+    """Residual of each reproduced block against the target after the best scale per block."""
+    num = np.sum(B * Bhat, axis=(-2, -1))
+    den = np.sum(B * B, axis=(-2, -1))
+    s = np.divide(num, den, out=np.zeros_like(num), where=den > 1e-300)
+    r = B * s[..., None, None] - Bhat
+    return np.sqrt(np.sum(r ** 2, axis=(-3, -2, -1)) / np.maximum(np.sum(Bhat ** 2, axis=(-3, -2, -1)), 1e-300))
+
+
+def cameras_general(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cameras (m, 3, 3, 4) from consistent rank-6 triplet matrices M (m, 9, 9), and the fit residual."""
+    m = len(M)
+    M = 0.5 * (M + np.swapaxes(M, 1, 2))
+    w, v = np.linalg.eigh(M)
+    order = np.argsort(w, axis=1)
+    w = np.take_along_axis(w, order, 1)
+    v = np.take_along_axis(v, order[:, None, :], 2)
+    X = v[:, :, 6:9] * np.sqrt(np.maximum(w[:, None, 6:9], 0))
+    Y = v[:, :, 0:3] * np.sqrt(np.maximum(-w[:, None, 0:3], 0))
+    # candidates: Y' = Y[:, :, perm] * signs -> (m, 48, 9, 3)
+    Yp = Y[:, :, _PERMS]  # (m, 9, 6, 3)
+    Yp = np.transpose(Yp, (0, 2, 1, 3))[:, :, None] * _SIGNS[None, None, :, None, :]  # (m, 6, 8, 9, 3)
+    Yp = Yp.reshape(m, 48, 9, 3)
+    U = (X[:, None] + Yp) / np.sqrt(2.0)
+    V = (X[:, None] - Yp) / np.sqrt(2.0)
+    U = U.reshape(m, 48, 3, 3, 3)
+    V = V.reshape(m, 48, 3, 3, 3)
+    det = np.linalg.det(V)
+    ok = np.all(np.abs(det) > 1e-12 * np.max(np.abs(V), axis=(-2, -1)) ** 3, axis=-1)
+    Vs = np.where(ok[..., None, None, None], V, np.eye(3))
+    T = np.linalg.solve(Vs, U)
+    t = vex(T)
+    upper = np.stack([M[:, 0:3, 3:6], M[:, 0:3, 6:9], M[:, 3:6, 6:9]], axis=1)
+    res = _relative_fit(_reproduce(Vs, t), upper[:, None])
+    res[~ok] = np.inf
+    best = np.argmin(res, axis=1)
+    r = np.arange(m)
+    Vb, tb = Vs[r, best], t[r, best]
+    return vt_to_cameras(Vb, tb), res[r, best]
+
+
+def vt_to_cameras(V: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """P = V^-T [I | -t] for batches of V (..., 3, 3) and t (..., 3)."""
+    A = np.swapaxes(np.linalg.inv(V), -1, -2)
+    return np.concatenate([A, -(A @ t[..., None])], axis=-1)
+
+
+def null_left(F: np.ndarray) -> np.ndarray:
+    """Unit e with e^T F = 0 for each 3x3 F (..., 3, 3)."""
+    u, _, _ = np.linalg.svd(F)
+    return u[..., :, 2]
+
+
+def cameras_collinear_canonical(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The a-independent part of the collinear triplet cameras.
+
+    Returns P_a (m, 3, 4), P_b = [I | 0] (m, 3, 4), the fixed part M_c
+    (m, 3, 4) and e_c (m, 3) of the third camera P_c = M_c + e_c a^T, in a
+    frame where every camera is finite.
+    """
+    m = len(M)
+    Fab = M[:, 0:3, 3:6]
+    Fcb = np.swapaxes(M[:, 3:6, 6:9], 1, 2)
+    ea = null_left(Fab)
+    ec = null_left(Fcb)
+    Pa = np.concatenate([skew(ea) @ Fab, ea[..., None]], axis=-1)
+    Pb = np.concatenate([np.repeat(np.eye(3)[None], m, 0), np.zeros((m, 3, 1))], axis=-1)
+    Mc = np.concatenate([skew(ec) @ Fcb, np.zeros((m, 3, 1))], axis=-1)
+    # In this (Hartley-Zisserman) frame the centre of P_a lies on the plane at
+    # infinity. Move that plane to p^T X + w = 0 with p the epipole of a in
+    # image b (the null vector of [e_a]x F_ab): all three cameras become
+    # finite, P_b stays [I | 0], and P_c keeps the form M_c + e_c a^T.
+    _, _, vt = np.linalg.svd(Fab)
+    p = vt[:, 2, :]
+    Hinv = np.repeat(np.eye(4)[None], m, 0)
+    Hinv[:, 3, :3] = -p
+    return Pa @ Hinv, Pb, Mc @ Hinv, ec
+
+
+def triangulate_two(P1: np.ndarray, P2: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Linear two-view triangulation, batched: unit homogeneous points (k, 4)."""
+    A = np.stack([
+        x1[:, 0:1] * P1[:, 2] - P1[:, 0], x1[:, 1:2] * P1[:, 2] - P1[:, 1],
+        x2[:, 0:1] * P2[:, 2] - P2[:, 0], x2[:, 1:2] * P2[:, 2] - P2[:, 1],
+    ], axis=1)
+    A /= np.maximum(np.linalg.norm(A, axis=2, keepdims=True), 1e-300)
+    _, _, vt = np.linalg.svd(A)
+    return vt[:, -1]
+
+
+def solve_third_camera(Pa, Pb, Mc, B, owner, xa, xb, xc, n_triplets: int, robust_rounds: int = 3):
+    """Least squares for the free parameters theta (m, L) of P_c = M_c + sum_l theta_l B_l.
+
+    Each 3-view correspondence k of triplet owner[k] (normalised homogeneous
+    xa, xb, xc) gives x_c x (P_c X) = 0 with X triangulated from views a and
+    b: linear in theta (paper sections 4.1.1 and 4.1.2). Projective
+    collinear triplets have B_l = e_c e_l^T (L = 4); calibrated ones have a
+    single B = [0 | R_c d] for the position along the line. Gauss-Newton
+    steps on the original rows keep full accuracy, and Cauchy reweighting
+    damps wrong matches.
+    """
+    X = triangulate_two(Pa[owner], Pb[owner], xa, xb)
+    q = np.cross(xc, np.einsum("kij,kj->ki", Mc[owner], X))  # (k, 3)
+    J = np.cross(xc[:, None, :], np.einsum("klij,kj->kli", B[owner], X))  # (k, L, 3)
+    L = B.shape[1]
+    weight = np.ones(len(owner))
+    theta = np.zeros((n_triplets, L))
+    for round_ in range(robust_rounds + 1):
+        r = q + np.einsum("kl,kli->ki", theta[owner], J)
+        err = np.linalg.norm(r, axis=1) / np.maximum(np.linalg.norm(xc, axis=1), 1e-300)
+        if round_ > 0:
+            scale = max(1.4826 * float(np.median(err)) if len(err) else 1.0, 1e-12)
+            weight = 1.0 / (1.0 + (err / (3.0 * scale)) ** 2)
+        A = np.zeros((n_triplets, L, L))
+        g = np.zeros((n_triplets, L))
+        np.add.at(A, owner, np.einsum("kli,kni->kln", J, J) * weight[:, None, None])
+        np.add.at(g, owner, np.einsum("kli,ki->kl", J, r) * weight[:, None])
+        tr = np.trace(A, axis1=1, axis2=2)
+        A += (1e-14 * np.maximum(tr, 1e-300))[:, None, None] * np.eye(L)
+        theta = theta - np.linalg.solve(A, g[..., None])[..., 0]
+    return theta
+
+
+def collinear_basis(ec: np.ndarray) -> np.ndarray:
+    """B_l = e_c e_l^T (m, 4, 3, 4): the directions of the free a in P_c = M_c + e_c a^T."""
+    return ec[:, None, :, None] * np.eye(4)[None, :, None, :]

@@ -1,0 +1,226 @@
+"""Stitching triplet reconstructions into one frame.
+
+Two triplets are adjacent in the triplet graph when they share two cameras.
+The graph is walked breadth first from its centre (found by a double BFS
+sweep), so that the tree is as shallow as possible: every hop adds a little
+error, and an arbitrary spanning tree of a sequence can be many times deeper
+(44 hops against 8 for 20 KITTI-like cameras). Among the possible parents one
+level up, each triplet takes the best-recovered one. Each tree edge gives the
+transform from the child's frame to the parent's, from the two shared
+cameras: a 4x4 projective H (a small
+homogeneous linear system with the two camera scales), or a similarity
+whose rotation comes from both shared cameras and whose scale and
+translation are fitted by least squares on both centres.
+
+Transforms are 4x4 matrices in both cases, so all of them are computed in
+one batch and composed towards the root by pointer jumping (log depth
+batched products), not by a Python walk over the triplets. A camera takes
+its pose from the triplet that reaches it first, as a breadth-first walk
+would.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, shortest_path
+
+from ..geometry import project_to_so3
+
+
+@dataclass
+class Stitched:
+    """One connected component of stitched triplets."""
+
+    cameras: np.ndarray  # (k,) image ids placed
+    P: np.ndarray | None  # (k, 3, 4) projective cameras (normalised coordinates)
+    R: np.ndarray | None  # (k, 3, 3) Euclidean
+    C: np.ndarray | None  # (k, 3)
+    triplets: np.ndarray  # (t,) indices of the triplets used
+    depth: np.ndarray  # (t,) depth of each triplet in the tree
+
+
+def triplet_adjacency(triplets: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Edges (u, v) between triplets that share a pair (two cameras).
+
+    For a pair in k triplets, each is joined to that pair's first triplet and
+    to the next one (a star plus a chain), which keeps the graph connected in
+    the same way as all k(k-1)/2 edges but with O(k) of them.
+    """
+    t = np.sort(triplets, axis=1)
+    m = len(t)
+    keys = np.concatenate([t[:, 0] * n + t[:, 1], t[:, 0] * n + t[:, 2], t[:, 1] * n + t[:, 2]])
+    owner = np.tile(np.arange(m), 3)
+    order = np.lexsort((owner, keys))
+    k, o = keys[order], owner[order]
+    same = k[1:] == k[:-1]
+    chain_u, chain_v = o[:-1][same], o[1:][same]
+    first = np.searchsorted(k, k, side="left")
+    star = first != np.arange(len(k))
+    star_u, star_v = o[first][star], o[star]
+    u = np.concatenate([chain_u, star_u])
+    v = np.concatenate([chain_v, star_v])
+    e = np.unique(np.sort(np.stack([u, v], 1), axis=1), axis=0) if len(u) else np.zeros((0, 2), int)
+    return e[:, 0], e[:, 1]
+
+
+def triplet_components(triplets: np.ndarray, n: int) -> np.ndarray:
+    """Component label of each triplet in the triplet graph."""
+    u, v = triplet_adjacency(triplets, n)
+    m = len(triplets)
+    g = coo_matrix((np.ones(len(u)), (u, v)), shape=(m, m))
+    return connected_components(g, directed=False)[1]
+
+
+def _bfs_tree(triplets: np.ndarray, quality: np.ndarray, n: int):
+    """Shallowest spanning forest: per component, BFS from a centre; parents chosen by quality.
+
+    Returns parent (m,) (roots point to themselves), depth (m,) and the
+    component label of each triplet.
+    """
+    m = len(triplets)
+    u, v = triplet_adjacency(triplets, n)
+    g = coo_matrix((np.ones(len(u)), (u, v)), shape=(m, m)).tocsr()
+    g = g + g.T
+    _, labels = connected_components(g, directed=False)
+    depth = np.full(m, -1)
+    for lab in np.unique(labels):
+        members = np.flatnonzero(labels == lab)
+        start = members[np.argmin(quality[members])]
+        # double sweep: the middle of a longest shortest path approximates the centre
+        d0 = _hops(g, start)
+        far = members[np.argmax(d0[members])]
+        d1 = _hops(g, far)
+        far2 = members[np.argmax(d1[members])]
+        d2 = _hops(g, far2)
+        ecc = np.maximum(d1, d2)[members]
+        root = members[np.lexsort((quality[members], ecc))[0]]
+        depth[members] = _hops(g, root)[members]
+    # each node's parent: the best-quality neighbour one level up
+    uu = np.concatenate([u, v])
+    vv = np.concatenate([v, u])
+    up = depth[uu] == depth[vv] - 1
+    uu, vv = uu[up], vv[up]
+    order = np.lexsort((quality[uu], vv))
+    uu, vv = uu[order], vv[order]
+    first = np.r_[True, vv[1:] != vv[:-1]]
+    parent = np.arange(m)
+    parent[vv[first]] = uu[first]
+    return parent, depth, labels
+
+
+def _hops(g, source: int) -> np.ndarray:
+    """Hop distance from `source` to every triplet (-1 where unreachable)."""
+    d = shortest_path(g, directed=False, unweighted=True, indices=source)
+    return np.where(np.isfinite(d), d, -1).astype(int)
+
+
+def _shared(tri_child: np.ndarray, tri_parent: np.ndarray):
+    """Positions (in child and in parent) of the two cameras each tree edge shares."""
+    eq = tri_child[:, :, None] == tri_parent[:, None, :]  # (e, 3, 3)
+    pos_c = np.argsort(~eq.any(axis=2), axis=1, kind="stable")[:, :2]
+    pos_p = np.argmax(np.take_along_axis(eq, pos_c[:, :, None], axis=1), axis=2)
+    return pos_c, pos_p
+
+
+def _projective_edge(Pc: np.ndarray, Pp: np.ndarray) -> np.ndarray:
+    """G (e, 4, 4) with P_child ~ P_parent G for the two shared cameras of each edge."""
+    e = len(Pc)
+    A = np.zeros((e, 24, 18))
+    for s in range(2):
+        Pp_s = Pp[:, s] / np.linalg.norm(Pp[:, s], axis=(1, 2), keepdims=True)
+        Pc_s = Pc[:, s] / np.linalg.norm(Pc[:, s], axis=(1, 2), keepdims=True)
+        A[:, 12 * s:12 * s + 12, :16] = -np.einsum("eac,bd->eabcd", Pp_s, np.eye(4)).reshape(e, 12, 16)
+        A[:, 12 * s:12 * s + 12, 16 + s] = Pc_s.reshape(e, 12)
+    _, _, vt = np.linalg.svd(A)
+    G = vt[:, -1, :16].reshape(e, 4, 4)
+    return G / np.linalg.norm(G, axis=(1, 2), keepdims=True)
+
+
+def _similarity_edge(Rc, Cc, Rp, Cp) -> np.ndarray:
+    """S (e, 4, 4) = [[sR, tau], [0, 1]] mapping child-frame points to the parent frame."""
+    R = project_to_so3(np.einsum("esji,esjk->eik", Rp, Rc))  # sum_s R_p^T R_c
+    mc, mp = Cc.mean(axis=1), Cp.mean(axis=1)
+    dc = np.einsum("eij,esj->esi", R, Cc - mc[:, None])
+    dp = Cp - mp[:, None]
+    s = np.sum(dc * dp, axis=(1, 2)) / np.maximum(np.sum(dc * dc, axis=(1, 2)), 1e-300)
+    S = np.zeros((len(R), 4, 4))
+    S[:, :3, :3] = s[:, None, None] * R
+    S[:, :3, 3] = mp - s[:, None] * np.einsum("eij,ej->ei", R, mc)
+    S[:, 3, 3] = 1.0
+    return S
+
+
+def _compose_to_root(parent: np.ndarray, T: np.ndarray, normalise: bool) -> np.ndarray:
+    """Pointer jumping: T_root[v] = T[root..] ... T[parent(v)] T[v], in log(depth) batched steps."""
+    anc = parent.copy()
+    T = T.copy()
+    while True:
+        todo = np.flatnonzero(anc != anc[anc])
+        if len(todo) == 0:
+            break
+        a = anc[todo]
+        T[todo] = T[a] @ T[todo]
+        if normalise:
+            T[todo] /= np.linalg.norm(T[todo], axis=(1, 2), keepdims=True)
+        anc[todo] = anc[a]
+    return T
+
+
+def stitch(triplets: np.ndarray, n: int, quality: np.ndarray, P: np.ndarray | None = None,
+           R: np.ndarray | None = None, C: np.ndarray | None = None, min_cameras: int = 3) -> list[Stitched]:
+    """Stitch per-triplet cameras into one frame per connected component, largest first.
+
+    Give P (m, 3, 3, 4) for projective triplets, or R (m, 3, 3, 3) and C (m, 3, 3)
+    for Euclidean ones. Triplets with non-finite quality are left out.
+    """
+    euclidean = P is None
+    triplets = np.sort(np.asarray(triplets, int), axis=1)
+    usable = np.flatnonzero(np.isfinite(quality))
+    if len(usable) == 0:
+        return []
+    tri = triplets[usable]
+    q = quality[usable]
+    m = len(tri)
+    parent, depth, labels = _bfs_tree(tri, q, n)
+    child = np.flatnonzero(parent != np.arange(m))
+    T = np.repeat(np.eye(4)[None], m, 0)
+    if len(child):
+        pos_c, pos_p = _shared(tri[child], tri[parent[child]])
+        rows = np.arange(len(child))[:, None]
+        if euclidean:
+            Rl, Cl = R[usable], C[usable]
+            T[child] = _similarity_edge(Rl[child][rows, pos_c], Cl[child][rows, pos_c],
+                                        Rl[parent[child]][rows, pos_p], Cl[parent[child]][rows, pos_p])
+        else:
+            Pl = P[usable]
+            T[child] = _projective_edge(Pl[child][rows, pos_c], Pl[parent[child]][rows, pos_p])
+    T = _compose_to_root(parent, T, normalise=not euclidean)
+    out = []
+    for lab in np.unique(labels):
+        members = np.flatnonzero(labels == lab)
+        cams = tri[members].ravel()
+        if len(np.unique(cams)) < min_cameras:
+            continue
+        # the first placement of each camera: smallest depth, then best quality
+        key = np.lexsort((np.repeat(q[members], 3), np.repeat(depth[members], 3), cams))
+        cams_sorted = cams[key]
+        firsts = key[np.r_[True, cams_sorted[1:] != cams_sorted[:-1]]]
+        tri_of = members[firsts // 3]
+        slot = firsts % 3
+        ids = cams[firsts]
+        Tm = T[tri_of]
+        if euclidean:
+            Rl, Cl = R[usable], C[usable]
+            scale = np.cbrt(np.linalg.det(Tm[:, :3, :3]))
+            Rot = Tm[:, :3, :3] / scale[:, None, None]
+            Rg = Rl[tri_of, slot] @ np.swapaxes(Rot, 1, 2)
+            Cg = np.einsum("kij,kj->ki", Tm[:, :3, :3], Cl[tri_of, slot]) + Tm[:, :3, 3]
+            out.append(Stitched(ids, None, project_to_so3(Rg), Cg, usable[members], depth[members]))
+        else:
+            Pg = P[usable][tri_of, slot] @ np.linalg.inv(Tm)
+            Pg /= np.linalg.norm(Pg, axis=(1, 2), keepdims=True)
+            out.append(Stitched(ids, Pg, None, None, usable[members], depth[members]))
+    return sorted(out, key=lambda s: len(s.cameras), reverse=True)

@@ -1,0 +1,106 @@
+"""Cameras of every triplet of the cover, from the averaged n-view matrix.
+
+Dispatches each triplet to the right recovery: projective or Euclidean,
+general position or collinear (the free parameter fixed from 3-view
+correspondences). All triplets of a kind are recovered in one batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..averaging.nview import PairBlocks
+from ..geometry import fundamental_from_cameras, skew
+from .euclidean import relative_poses, triplet_poses
+from .projective import cameras_collinear_canonical, cameras_general, collinear_basis, solve_third_camera
+
+
+@dataclass
+class TripletCameras:
+    """Per-triplet cameras in each triplet's own frame (normalised image coordinates)."""
+
+    triplets: np.ndarray  # (m, 3) sorted
+    quality: np.ndarray  # (m,) relative tensor residual of the recovered cameras; inf = failed
+    P: np.ndarray | None = None  # (m, 3, 3, 4) projective
+    R: np.ndarray | None = None  # (m, 3, 3, 3) Euclidean, camera from world
+    C: np.ndarray | None = None  # (m, 3, 3)
+
+
+def _fit(blocks_hat: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+    """Relative residual of reproduced blocks (m, 3, 3, 3) after the best scale per block."""
+    num = np.sum(blocks * blocks_hat, axis=(-2, -1))
+    den = np.sum(blocks * blocks, axis=(-2, -1))
+    s = np.divide(num, den, out=np.zeros_like(num), where=den > 1e-300)
+    r = blocks * s[..., None, None] - blocks_hat
+    return np.sqrt(np.sum(r ** 2, axis=(1, 2, 3)) / np.maximum(np.sum(blocks_hat ** 2, axis=(1, 2, 3)), 1e-300))
+
+
+_PAIRS = ((0, 1), (0, 2), (1, 2))
+
+
+def _upper(M: np.ndarray) -> np.ndarray:
+    return np.stack([M[:, 0:3, 3:6], M[:, 0:3, 6:9], M[:, 3:6, 6:9]], axis=1)
+
+
+def recover_projective(Y: PairBlocks, triplets: np.ndarray, collinear: np.ndarray,
+                       tri_corr: tuple | None) -> TripletCameras:
+    """Projective cameras per triplet. tri_corr = (owner, xa, xb, xc) homogeneous normalised points."""
+    t = np.sort(triplets, axis=1)
+    m = len(t)
+    M = Y.triplet_matrices(t)
+    P = np.full((m, 3, 3, 4), np.nan)
+    col = np.asarray(collinear, bool)
+    gen = np.flatnonzero(~col)
+    if len(gen):
+        P[gen], _ = cameras_general(M[gen])
+    idx = np.flatnonzero(col)
+    if len(idx):
+        if tri_corr is None:
+            raise ValueError("collinear triplets need 3-view correspondences")
+        owner, xa, xb, xc = tri_corr
+        remap = -np.ones(m, int)
+        remap[idx] = np.arange(len(idx))
+        keep = remap[owner] >= 0
+        Pa, Pb, Mc, ec = cameras_collinear_canonical(M[idx])
+        enough = np.bincount(remap[owner[keep]], minlength=len(idx)) >= 6
+        a = solve_third_camera(Pa, Pb, Mc, collinear_basis(ec), remap[owner[keep]], xa[keep], xb[keep], xc[keep], len(idx))
+        Pc = Mc + ec[:, :, None] * a[:, None, :]
+        Pk = np.stack([Pa, Pb, Pc], axis=1)
+        Pk[~enough] = np.nan
+        P[idx] = Pk
+    ok = np.all(np.isfinite(P), axis=(1, 2, 3))
+    quality = np.full(m, np.inf)
+    if np.any(ok):
+        rep = np.stack([fundamental_from_cameras(P[ok, a], P[ok, b]) for a, b in _PAIRS], axis=1)
+        quality[ok] = _fit(_upper(M[ok]), rep)
+    return TripletCameras(t, quality, P=P)
+
+
+def recover_euclidean(Y: PairBlocks, triplets: np.ndarray, collinear: np.ndarray,
+                      pair_corr: tuple, tri_corr: tuple | None, priors: tuple | None = None) -> TripletCameras:
+    """Rotations and centres per triplet from averaged essential blocks.
+
+    pair_corr = (owner, xi, xj): 2-view correspondences (homogeneous
+    normalised) owned by pair indices of Y, for cheirality. priors =
+    (has_prior, R, t) per pair of Y, for pairs without images (virtual cameras).
+    """
+    t = np.sort(triplets, axis=1)
+    m = len(t)
+    tp = Y.triplet_pair_index(t)
+    used = np.unique(tp)
+    remap = -np.ones(len(Y.pairs), int)
+    remap[used] = np.arange(len(used))
+    owner, xi, xj = pair_corr
+    keep = remap[owner] >= 0
+    hp, pR, pt = priors if priors is not None else (None, None, None)
+    R, tt, _ = relative_poses(Y.blocks[used], remap[owner[keep]], xi[keep], xj[keep],
+                              None if pR is None else pR[used], None if pt is None else pt[used],
+                              None if hp is None else hp[used])
+    Rt, Ct, closure = triplet_poses(R[remap[tp]], tt[remap[tp]], collinear, tri_corr)
+    rep = np.stack([Rt[:, a] @ skew(Ct[:, a] - Ct[:, b]) @ np.swapaxes(Rt[:, b], 1, 2) for a, b in _PAIRS], axis=1)
+    quality = _fit(Y.blocks[tp], rep)
+    quality[~np.isfinite(closure)] = np.inf
+    quality[~np.all(np.isfinite(Ct), axis=(1, 2))] = np.inf
+    return TripletCameras(t, quality, R=Rt, C=Ct)

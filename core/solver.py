@@ -1,0 +1,261 @@
+"""From verified pairwise tensors and tracks to cameras: cover, averaging, recovery.
+
+This is the heart of Linea, shared by every input (images, COLMAP databases,
+track files, synthetic scenes). Each step is a plain function that
+`core.pipeline` calls as a stage:
+
+    choose_method -> build_cover -> add_virtual_cameras -> average_tensors -> recover_models
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .averaging.admm import AveragingOptions, AveragingResult, average
+from .averaging.nview import PairBlocks, hartley_normalisers, normalise_blocks
+from .averaging.virtual import VirtualCameras, build_virtual_cameras, choose_matches
+from .errors import InputError, ReconstructionError
+from .geometry import projection_from_pose, unit_frobenius
+from .graph.collinearity import triplet_epipoles
+from .graph.cover import CoverOptions, TripletCover, build_cover, measure_triplets, spanning_tree_union, triangles
+from .graph.tracks import Tracks, triplet_correspondences
+from .graph.viewgraph import ViewGraph, pair_correspondences
+from .model import Model
+from .recovery.stitch import Stitched, stitch
+from .recovery.triangulate import to_euclidean, triangulate
+from .recovery.triplets import recover_euclidean, recover_projective
+
+METHODS = ("auto", "vc", "r4", "gpsfm", "gesfm")
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    method: str = "auto"
+    cover: CoverOptions = field(default_factory=CoverOptions)
+    averaging: AveragingOptions = field(default_factory=AveragingOptions)
+    max_pair_matches: int = 200  # 2-view inliers per pair used for cheirality
+    max_triplet_matches: int = 300  # 3-view matches per triplet for the collinear parameter
+    average_collinear_triplets: bool = True  # VC: also average the real collinear triplets
+    seed: int = 0
+
+
+@dataclass
+class Averaged:
+    """The averaging stage's output: enriched blocks, triplets used and the ADMM record."""
+
+    method: str  # the averaging setting (gpsfm, gesfm, r4f, r4e)
+    calibrated: bool
+    N: np.ndarray  # (n, 3, 3) per-image normalisation (pixels -> normalised)
+    measured: PairBlocks  # normalised measured blocks over images + virtual nodes
+    triplets: np.ndarray  # (t, 3) triplets averaged
+    collinear: np.ndarray  # (t,) recovered with the collinear method
+    recover: np.ndarray  # (t,) used for recovery and stitching
+    result: AveragingResult
+    virtual: VirtualCameras | None = None
+
+
+def calibrated_path(graph: ViewGraph, method: str) -> bool:
+    """Whether the method runs on E (calibrated) or F for this graph."""
+    if method == "gesfm" and not graph.calibrated:
+        raise InputError("gesfm averages essential matrices and needs calibrated images (give --calibration or --focal)")
+    if method == "gpsfm":
+        return False
+    return graph.calibrated
+
+
+def choose_method(graph: ViewGraph, options: CoverOptions = CoverOptions()) -> tuple[str, dict]:
+    """`auto`: R4 when every candidate triplet is collinear, VC otherwise. Returns the pick and why."""
+    n = graph.n_images
+    w = 1.0 / np.maximum(graph.n_inliers, 1)
+    k = options.n_trees_e if graph.calibrated else options.n_trees_f
+    cand = triangles(graph.pairs[spanning_tree_union(graph.pairs, w, n, k)], n)
+    if len(cand) == 0:
+        raise ReconstructionError("the viewing graph has no triplet of mutually matched images")
+    ratio, cos, col = measure_triplets(graph, cand, options)
+    frac = float(col.mean())
+    method = "r4" if frac == 1.0 else "vc"
+    why = ("every candidate triplet is collinear" if method == "r4"
+           else f"{(~col).sum()} of {len(col)} candidate triplets are in general position")
+    return method, {
+        "picked": method, "reason": why, "candidate_triplets": int(len(cand)),
+        "collinear_fraction": frac, "median_angle_cos": float(np.median(cos)),
+        "median_epipole_ratio": float(np.median(ratio)),
+        "thresholds": {"angle_cos": options.angle_cos_threshold, "epipole_ratio": options.epipole_threshold},
+    }
+
+
+def normalisers(graph: ViewGraph, calibrated: bool) -> np.ndarray:
+    """Pixels -> normalised coordinates per image: K^-1 when calibrated, Hartley otherwise."""
+    if calibrated:
+        return np.linalg.inv(graph.K)
+    return hartley_normalisers(graph.keypoints, graph.sizes)
+
+
+def measured_blocks(graph: ViewGraph, N: np.ndarray, calibrated: bool) -> PairBlocks:
+    if calibrated:
+        return PairBlocks(graph.n_images, graph.pairs, unit_frobenius(graph.E))
+    return normalise_blocks(PairBlocks(graph.n_images, graph.pairs, graph.F), N)
+
+
+def _homog_norm(N: np.ndarray, image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    x = np.einsum("kij,kj->ki", N[image], np.c_[xy, np.ones(len(xy))])
+    return x / x[:, 2:3]
+
+
+def _pair_corr(graph: ViewGraph, N: np.ndarray, options: SolverOptions):
+    owner, xi, xj = pair_correspondences(graph, np.arange(len(graph.pairs)), options.max_pair_matches, options.seed)
+    i, j = graph.pairs[owner, 0], graph.pairs[owner, 1]
+    return owner, _homog_norm(N, i, xi), _homog_norm(N, j, xj)
+
+
+def _triplet_corr(tracks: Tracks, triplets: np.ndarray, N: np.ndarray, options: SolverOptions):
+    owner, obs = triplet_correspondences(tracks, triplets, options.max_triplet_matches, options.seed)
+    xs = [_homog_norm(N, tracks.image[obs[:, k]], tracks.xy[obs[:, k]]) for k in range(3)]
+    return owner, obs, xs
+
+
+def add_virtual_cameras(graph: ViewGraph, tracks: Tracks, cover: TripletCover, calibrated: bool,
+                        options: SolverOptions = SolverOptions()) -> VirtualCameras | None:
+    """One virtual camera per collinear triplet of the cover that has a usable 3-view match."""
+    anchor = np.flatnonzero(cover.kept & cover.collinear)
+    if len(anchor) == 0:
+        return None
+    N = normalisers(graph, calibrated)
+    tri = cover.triplets[anchor]
+    owner, obs, xs = _triplet_corr(tracks, tri, N, options)
+    F = graph.F
+    pb = PairBlocks(graph.n_images, graph.pairs, F)
+    tp = pb.triplet_pair_index(tri)
+    e = triplet_epipoles(F, tp)
+    xs_px = np.stack([tracks.xy[obs[:, k]] for k in range(3)], 1)
+    best = choose_matches(owner, xs_px, F, tp, e, graph.sizes[tri], len(tri))
+    ok = best >= 0
+    if not ok.any():
+        return None
+    sel = best[ok]
+    xs_norm = np.stack([xs[k][sel] for k in range(3)], 1)
+    blocks = measured_blocks(graph, N, calibrated)
+    keep_tri = np.flatnonzero(ok)
+    remap = -np.ones(len(tri), int)
+    remap[keep_tri] = np.arange(len(keep_tri))
+    in_kept = remap[owner] >= 0
+    tri_corr = (remap[owner[in_kept]], xs[0][in_kept], xs[1][in_kept], xs[2][in_kept])
+    pair_corr = _pair_corr(graph, N, options) if calibrated else None
+    return build_virtual_cameras(graph.n_images, anchor[ok], tri[ok], obs[sel], xs_norm, blocks, calibrated,
+                                 pair_corr=pair_corr, tri_corr=tri_corr)
+
+
+def average_tensors(graph: ViewGraph, cover: TripletCover, virtual: VirtualCameras | None,
+                    options: SolverOptions = SolverOptions(), progress=None, cancel=None) -> Averaged:
+    """Normalise, enrich with virtual cameras, and run the ADMM of the cover's method."""
+    method = cover.method
+    calibrated = calibrated_path(graph, method)
+    N = normalisers(graph, calibrated)
+    real = measured_blocks(graph, N, calibrated)
+    kept = cover.kept
+    tri = cover.triplets[kept]
+    col = cover.collinear[kept]
+    if method == "r4":
+        setting = "r4e" if calibrated else "r4f"
+        triplets, collinear, recover = tri, np.ones(len(tri), bool), np.ones(len(tri), bool)
+    else:
+        setting = "gesfm" if calibrated else "gpsfm"
+        recover = ~col
+        triplets, collinear = tri, np.zeros(len(tri), bool)
+        if method == "vc" and not options.average_collinear_triplets:
+            triplets, recover, collinear = tri[~col], recover[~col], collinear[~col]
+    n_total = graph.n_images
+    blocks = real
+    if method == "vc" and virtual is not None and virtual.n:
+        n_total = graph.n_images + virtual.n
+        blocks = PairBlocks(n_total, np.concatenate([real.pairs, virtual.pairs]), np.concatenate([real.blocks, virtual.blocks]))
+        vt = virtual.triplets()
+        triplets = np.concatenate([triplets, vt])
+        collinear = np.concatenate([collinear, np.zeros(len(vt), bool)])
+        recover = np.concatenate([recover, np.ones(len(vt), bool)])
+    if len(triplets) == 0:
+        raise ReconstructionError(f"the {method} cover is empty: no usable triplet of images")
+    res = average(blocks, triplets, setting, options.averaging, progress=progress, cancel=cancel)
+    return Averaged(setting, calibrated, N, blocks, np.sort(triplets, axis=1), collinear, recover, res, virtual)
+
+
+def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: SolverOptions = SolverOptions(),
+                   min_cameras: int = 3) -> list[Model]:
+    """Cameras per triplet, stitched per connected component, then triangulated: one Model each."""
+    use = np.flatnonzero(avg.recover)
+    tri, col = avg.triplets[use], avg.collinear[use]
+    n = graph.n_images
+    N = avg.N
+    real_tri = np.all(tri < n, axis=1)
+    owner, obs, xs = _triplet_corr(tracks, np.where(real_tri[:, None], tri, 0), N, options)
+    keep = real_tri[owner]
+    tri_corr = (owner[keep], xs[0][keep], xs[1][keep], xs[2][keep])
+    Y = avg.result.Y
+    if avg.calibrated:
+        owner_p, xi, xj = _pair_corr(graph, N, options)  # real pairs come first in Y
+        priors = None
+        v = avg.virtual
+        if v is not None and len(Y.pairs) > len(graph.pairs):
+            P = len(Y.pairs)
+            hp = np.zeros(P, bool)
+            hp[len(graph.pairs):] = True
+            pR = np.repeat(np.eye(3)[None], P, 0)
+            pt = np.zeros((P, 3))
+            pR[len(graph.pairs):] = v.prior_R
+            pt[len(graph.pairs):] = v.prior_t
+            priors = (hp, pR, pt)
+        tc = recover_euclidean(Y, tri, col, (owner_p, xi, xj), tri_corr, priors)
+        parts = stitch(tc.triplets, Y.n, tc.quality, R=tc.R, C=tc.C, min_cameras=1)
+    else:
+        tc = recover_projective(Y, tri, col, tri_corr)
+        parts = stitch(tc.triplets, Y.n, tc.quality, P=tc.P, min_cameras=1)
+    models = []
+    for part in parts:
+        real = part.cameras < n
+        if real.sum() < min_cameras:
+            continue
+        models.append(_model_from_part(graph, tracks, avg, part, real))
+    return models
+
+
+def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stitched, real: np.ndarray) -> Model:
+    n = graph.n_images
+    ids = part.cameras[real]
+    registered = np.zeros(n, bool)
+    registered[ids] = True
+    P = np.full((n, 3, 4), np.nan)
+    K = R = C = None
+    if avg.calibrated:
+        K = graph.K.copy()
+        R = np.full((n, 3, 3), np.nan)
+        C = np.full((n, 3), np.nan)
+        R[ids], C[ids] = part.R[real], part.C[real]
+        P[ids] = projection_from_pose(K[ids], R[ids], C[ids])
+    else:
+        P[ids] = np.linalg.inv(avg.N[ids]) @ part.P[real]
+    t = tracks.restrict_images(registered, min_length=2)
+    Xh, _ = triangulate(P, t, registered, avg.N)
+    X = to_euclidean(Xh)
+    good = np.all(np.isfinite(X), axis=1)
+    t = t.select(good)
+    X = X[good]
+    info = {"triplets_stitched": int(len(part.triplets)), "tree_depth": int(part.depth.max()) if len(part.depth) else 0}
+    if avg.virtual is not None:
+        virt = part.cameras[~real]
+        if avg.calibrated:
+            info["virtual_centres"] = part.C[~real].tolist()
+        info["virtual_nodes"] = virt.tolist()
+    colors = _track_colors(graph, t)
+    return Model(list(graph.names), graph.sizes.copy(), registered, P, X, t, K=K, R=R, C=C, colors=colors,
+                 metric=avg.calibrated, info=info)
+
+
+def _track_colors(graph: ViewGraph, t: Tracks) -> np.ndarray | None:
+    """Each point's colour: that of its first observation's keypoint."""
+    if graph.colors is None or t.n_tracks == 0:
+        return None
+    offsets = np.r_[0, np.cumsum([len(c) for c in graph.colors])]
+    first = np.r_[0, np.flatnonzero(np.diff(t.track)) + 1]
+    return np.concatenate(graph.colors)[offsets[t.image[first]] + t.keypoint[first]].astype(np.uint8)
