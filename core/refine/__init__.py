@@ -1,0 +1,1 @@
+"""Bundle adjustment: Euclidean (pycolmap / Ceres) and projective."""

@@ -1,0 +1,90 @@
+"""Euclidean bundle adjustment with pycolmap (Ceres), on the Model's own tracks.
+
+Robust loss in pixels (Cauchy by default: it keeps refining through the
+outlier matches that averaging tolerates). The focal length can be refined,
+shared by all images or per image, for self-calibrated runs; the principal
+point stays fixed unless asked, since it is poorly constrained.
+`pycolmap.bundle_adjustment` fixes the gauge itself and takes a
+cancellation token, which a watcher thread trips when `cancel()` says so
+(Ceres releases the GIL, so the watcher runs).
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from ..errors import Cancelled, ReconstructionError
+from ..io.colmap_model import from_pycolmap, to_pycolmap
+from ..model import Model
+
+LOSSES = ("cauchy", "huber", "soft_l1", "trivial")
+
+
+def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool | None = None,
+                  loss: str = "cauchy", loss_scale_px: float = 1.0, max_iterations: int = 100,
+                  refine_principal_point: bool = False, num_threads: int = -1, cancel=None) -> Model:
+    """The refined copy of a metric `model`: K (if asked), R, C, P and points.
+
+    `shared_focal` (default: when every registered image has the same K)
+    refines one focal length for all images, else one per image. `cancel()`
+    is polled every 0.1 s while Ceres runs and stops it (raising Cancelled).
+    `info["bundle_adjustment"]` records the errors before and after.
+    """
+    import pycolmap
+
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {', '.join(LOSSES)}")
+    reg = np.flatnonzero(model.registered)
+    if len(reg) < 2:
+        raise ReconstructionError("bundle adjustment needs at least two registered cameras")
+    if shared_focal is None:
+        shared_focal = bool(np.allclose(model.K[reg], model.K[reg[0]], rtol=1e-9, atol=1e-9))
+    rec = to_pycolmap(model, shared_camera=shared_focal)
+    if rec.num_points3D() == 0:
+        raise ReconstructionError("bundle adjustment needs points seen by two registered cameras")
+
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = bool(refine_focal)
+    options.refine_principal_point = bool(refine_principal_point)
+    options.refine_extra_params = False
+    options.print_summary = False
+    options.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, loss.upper())
+    options.ceres.loss_function_scale = float(loss_scale_px)
+    options.ceres.solver_options.max_num_iterations = int(max_iterations)
+    options.ceres.solver_options.num_threads = int(num_threads)
+    options.ceres.solver_options.function_tolerance = 1e-8
+
+    before = model.mean_reprojection_error()
+    token = pycolmap.CancellationToken()
+    stop = threading.Event()
+    watcher = None
+    if cancel is not None:
+        def watch():
+            while not stop.wait(0.1):
+                if cancel():
+                    token.cancel()
+                    return
+        watcher = threading.Thread(target=watch, daemon=True)
+        watcher.start()
+    try:
+        pycolmap.bundle_adjustment(rec, options, token)
+    except InterruptedError:
+        raise Cancelled("bundle adjustment cancelled by the user") from None
+    finally:
+        stop.set()
+        if watcher is not None:
+            watcher.join()
+    if token.is_cancelled:
+        raise Cancelled("bundle adjustment cancelled by the user")
+    out = from_pycolmap(rec, model)
+    after = out.mean_reprojection_error()
+    if not np.isfinite(after):
+        raise ReconstructionError("bundle adjustment diverged")
+    out.info["bundle_adjustment"] = {
+        "mean_reprojection_error_px_before": before, "mean_reprojection_error_px_after": after,
+        "loss": loss, "loss_scale_px": loss_scale_px,
+        "refine_focal": bool(refine_focal), "shared_focal": bool(shared_focal),
+    }
+    return out

@@ -1,0 +1,87 @@
+"""Euclidean BA (pycolmap/Ceres): perturbed synthetic scenes converge back, focal included, and it can be cancelled."""
+
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from core.errors import Cancelled
+from core.geometry import projection_from_pose, rotation_about
+from core.graph.tracks import Tracks
+from core.model import Model
+from core.refine.euclidean import bundle_adjust
+from core.synthetic import SceneOptions, make_scene
+
+
+def _model(n=8, n_points=1500, seed=0, outliers=0.0):
+    sc = make_scene(SceneOptions(layout="kitti", n_cameras=n, n_points=n_points, seed=seed))
+    x, vis = sc.project(), sc.visible
+    keep = vis.sum(axis=0) >= 2
+    vis, x, pts = vis[:, keep], x[:, keep], sc.points[keep]
+    track, image = np.nonzero(vis.T)
+    xy = x[image, track].copy()
+    rng = np.random.default_rng(seed)
+    bad = rng.random(len(xy)) < outliers
+    xy[bad] += rng.uniform(-40, 40, size=(int(bad.sum()), 2))
+    t = Tracks(track, image, np.zeros(len(track), int), xy, vis.shape[1])
+    m = Model([f"{i}.png" for i in range(n)], sc.sizes, np.ones(n, bool), projection_from_pose(sc.K, sc.R, sc.C),
+              pts, t, K=sc.K.copy(), R=sc.R.copy(), C=sc.C.copy(), metric=True)
+    return m, bad
+
+
+def _perturb(m, seed=1, rot_deg=0.3, shift=0.05, point_noise=0.1, focal=1.0):
+    rng = np.random.default_rng(seed)
+    R = rotation_about(rng.normal(size=(m.n_images, 3)), np.radians(rot_deg)) @ m.R
+    C = m.C + rng.normal(scale=shift, size=m.C.shape)
+    K = m.K.copy()
+    K[:, :2, :2] *= focal
+    return replace(m, K=K, R=R, C=C, points=m.points + rng.normal(scale=point_noise, size=m.points.shape),
+                   P=projection_from_pose(K, R, C))
+
+
+def test_perturbed_scene_converges_to_zero_reprojection_error():
+    m, _ = _model()
+    p = _perturb(m)
+    assert p.mean_reprojection_error() > 3.0
+    out = bundle_adjust(p)
+    assert out.mean_reprojection_error() < 1e-4
+    assert out.info["bundle_adjustment"]["mean_reprojection_error_px_before"] > 3.0
+    np.testing.assert_allclose(out.K, p.K)  # focal not refined unless asked
+    np.testing.assert_allclose(out.P[2], projection_from_pose(out.K[2], out.R[2], out.C[2]))
+
+
+def test_shared_focal_is_refined_for_self_calibration():
+    m, _ = _model(seed=2)
+    p = _perturb(m, seed=3, focal=1.03)
+    out = bundle_adjust(p, refine_focal=True)
+    assert out.mean_reprojection_error() < 1e-3
+    assert np.ptp(out.K[:, 0, 0]) == 0.0  # one focal length for all images
+    assert out.K[0, 0, 0] == pytest.approx(m.K[0, 0, 0], rel=0.01)
+
+
+def test_robust_loss_ignores_outlier_observations():
+    m, bad = _model(seed=4, outliers=0.05)
+    out = bundle_adjust(_perturb(m, seed=5), loss="cauchy", loss_scale_px=1.0)
+    e = out.reprojection_errors()
+    assert np.median(e[~bad]) < 0.05
+
+
+def test_cancel_stops_ceres():
+    m, _ = _model(n=20, n_points=8000, seed=6)
+    p = _perturb(m, seed=7, point_noise=0.3)
+    start = time.perf_counter()
+    with pytest.raises(Cancelled):
+        bundle_adjust(p, cancel=lambda: time.perf_counter() - start > 0.3, max_iterations=1000)
+    assert time.perf_counter() - start < 5.0
+
+
+def test_per_image_focal_lengths():
+    m, _ = _model(seed=8)
+    p = _perturb(m, seed=9)
+    K = p.K.copy()
+    K[:, :2, :2] *= (1.0 + 0.02 * np.random.default_rng(10).standard_normal(len(K)))[:, None, None]
+    p = replace(p, K=K, P=projection_from_pose(K, p.R, p.C))
+    out = bundle_adjust(p, refine_focal=True, shared_focal=False)
+    assert out.mean_reprojection_error() < 1e-3
+    assert np.ptp(out.K[:, 0, 0]) > 0  # each image kept its own focal length
