@@ -36,9 +36,13 @@ def project_to_so3(m: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle_deg(r: np.ndarray) -> np.ndarray:
-    """Rotation angle of each rotation matrix r (..., 3, 3), in degrees."""
-    c = np.clip((np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    return np.degrees(np.arccos(c))
+    """Rotation angle of each rotation matrix r (..., 3, 3), in degrees.
+
+    From ||R - I||_F = 2 sqrt(2) sin(angle / 2), which stays exact near 0
+    where arccos of the trace loses half the digits.
+    """
+    d = np.linalg.norm(r - np.eye(3), axis=(-2, -1)) / (2.0 * np.sqrt(2.0))
+    return np.degrees(2.0 * np.arcsin(np.clip(d, 0.0, 1.0)))
 
 
 def rotation_about(axis: np.ndarray, angle: np.ndarray | float) -> np.ndarray:

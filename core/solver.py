@@ -182,8 +182,14 @@ def average_tensors(graph: ViewGraph, cover: TripletCover, virtual: VirtualCamer
 
 
 def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: SolverOptions = SolverOptions(),
-                   min_cameras: int = 3) -> list[Model]:
-    """Cameras per triplet, stitched per connected component, then triangulated: one Model each."""
+                   min_cameras: int = 3, timings: dict | None = None) -> list[Model]:
+    """Cameras per triplet, stitched per connected component, then triangulated: one Model each.
+
+    `timings`, if given, receives the seconds spent in triplet recovery and in stitching.
+    """
+    import time
+
+    t0 = time.perf_counter()
     use = np.flatnonzero(avg.recover)
     tri, col = avg.triplets[use], avg.collinear[use]
     n = graph.n_images
@@ -207,10 +213,13 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
             pt[len(graph.pairs):] = v.prior_t
             priors = (hp, pR, pt)
         tc = recover_euclidean(Y, tri, col, (owner_p, xi, xj), tri_corr, priors)
-        parts = stitch(tc.triplets, Y.n, tc.quality, R=tc.R, C=tc.C, min_cameras=1)
     else:
         tc = recover_projective(Y, tri, col, tri_corr)
-        parts = stitch(tc.triplets, Y.n, tc.quality, P=tc.P, min_cameras=1)
+    t1 = time.perf_counter()
+    parts = stitch(tc.triplets, Y.n, tc.quality, P=tc.P, R=tc.R, C=tc.C, min_cameras=1)
+    if timings is not None:
+        timings["recovery"] = t1 - t0
+        timings["stitching"] = time.perf_counter() - t1
     models = []
     for part in parts:
         real = part.cameras < n

@@ -44,6 +44,8 @@ class AveragingOptions:
     irls: bool = False  # reweight triplets by 1 / ||X_k - F_hat_k|| against outlier tensors
     irls_every: int = 10
     irls_floor: float = 1e-3
+    relaxation: float = 1.0  # over-relaxation alpha in [1, 1.8]
+    adaptive_rho: bool = False  # residual balancing of the penalty
 
 
 @dataclass
@@ -87,25 +89,35 @@ def average(F_hat: PairBlocks, triplets: np.ndarray, method: str,
     primal, dual = [], []
     converged = False
     it = 0
+    rho = 1.0
+    alpha = options.relaxation
     for it in range(1, options.max_iterations + 1):
         Yk = assemble_triplets(Y, tp)
         X = project(Yk - G)
+        Xr = alpha * X + (1.0 - alpha) * Yk
         # weighted per-pair mean of (X_k + G_k), with the data term
-        Z = triplet_upper_blocks(X + G) * w[:, None, None, None]  # (m, 3, 3, 3)
+        Z = triplet_upper_blocks(Xr + G) * w[:, None, None, None]  # (m, 3, 3, 3)
         wsum = S @ np.repeat(w, 3)
         acc = (S @ Z.reshape(3 * m, 9)).reshape(-1, 3, 3)
         Y_new = Y.copy()
-        Y_new[used] = (lam * Fh[used] + acc[used] / wsum[used, None, None]) / (1.0 + lam)
+        Y_new[used] = (lam * Fh[used] + rho * acc[used] / wsum[used, None, None]) / (rho + lam)
         if essential:
             Y_new[used] = project_essential_blocks(Y_new[used])
         Yk_new = assemble_triplets(Y_new, tp)
-        G += X - Yk_new
+        G += Xr - Yk_new
         scale = max(np.linalg.norm(Yk_new), 1e-300)
         r = np.linalg.norm(X - Yk_new) / scale
         s = np.linalg.norm(Yk_new - Yk) / scale
         primal.append(float(r))
         dual.append(float(s))
         Y = Y_new
+        if options.adaptive_rho and it % 5 == 0:
+            if r > 10 * s:
+                rho *= 2.0
+                G /= 2.0
+            elif s > 10 * r:
+                rho /= 2.0
+                G *= 2.0
         if options.irls and it % options.irls_every == 0:
             res = np.linalg.norm(Yk_new - Fk, axis=(1, 2)) / np.maximum(fk_norm, 1e-300)
             w = 1.0 / np.maximum(res, options.irls_floor)

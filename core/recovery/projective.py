@@ -154,6 +154,86 @@ def solve_third_camera(Pa, Pb, Mc, B, owner, xa, xb, xc, n_triplets: int, robust
         tr = np.trace(A, axis1=1, axis2=2)
         A += (1e-14 * np.maximum(tr, 1e-300))[:, None, None] * np.eye(L)
         theta = theta - np.linalg.solve(A, g[..., None])[..., 0]
+    return refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc)
+
+
+def triangulate_views(P: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Linear triangulation from v views, batched: P (k, v, 3, 4), x (k, v, 3) -> unit X (k, 4)."""
+    xd = x[..., :2] / x[..., 2:3]
+    A = np.concatenate([xd[..., 0:1] * P[..., 2, :] - P[..., 0, :], xd[..., 1:2] * P[..., 2, :] - P[..., 1, :]], axis=1)
+    A /= np.maximum(np.linalg.norm(A, axis=2, keepdims=True), 1e-300)
+    return np.linalg.svd(A)[2][:, -1]
+
+
+def _three_view_residuals(Pa, Pb, Pc, owner, xs):
+    """(k, 6) reprojection residuals (normalised units) of each match, triangulated in all three views."""
+    P = np.stack([Pa[owner], Pb[owner], Pc[owner]], axis=1)  # (k, 3, 3, 4)
+    X = triangulate_views(P, xs)
+    y = np.einsum("kvij,kj->kvi", P, X)
+    w = np.where(np.abs(y[..., 2:3]) < 1e-12, 1e-12, y[..., 2:3])
+    r = y[..., :2] / w - xs[..., :2] / xs[..., 2:3]
+    return r.reshape(len(owner), 6)
+
+
+def refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc, iterations: int = 8):
+    """Polish theta by Levenberg-Marquardt on the geometric 3-view reprojection error.
+
+    The linear estimate minimises an algebraic error with X triangulated
+    from views a and b only. Those X are noisy (short baselines, forward
+    motion), and noise in the regressor shrinks the estimate: a systematic
+    scale loss of a few percent per triplet that compounds along a sequence.
+    Triangulating each match in all three views and minimising its
+    reprojection error (Cauchy loss) removes that bias. Per triplet: steps
+    that do not lower its cost are rejected and damped.
+    """
+    m, L = theta.shape
+    if len(owner) == 0:
+        return theta
+    xs = np.stack([xa, xb, xc], axis=1)
+
+    def residuals(th):
+        return _three_view_residuals(Pa, Pb, Mc + np.einsum("ml,mlij->mij", th, B), owner, xs)
+
+    r = residuals(theta)
+    e = np.sqrt(np.sum(r ** 2, axis=1))
+    scale = np.maximum(1.4826 * np.median(e), 1e-9)
+    count = np.maximum(np.bincount(owner, minlength=m), 1)
+
+    def cost(r):
+        e2 = np.sum(r ** 2, axis=1)
+        return np.bincount(owner, weights=np.log1p(e2 / scale ** 2), minlength=m) / count
+
+    c = cost(r)
+    if L == 1:  # a position along the line: a coarse search in log scale first, robust to a bad start
+        for factor in np.exp(np.linspace(-3.0, 3.0, 25)):
+            cand = theta * factor
+            r_new = residuals(cand)
+            c_new = cost(r_new)
+            better = c_new < c
+            theta = np.where(better[:, None], cand, theta)
+            r = np.where(better[owner][:, None], r_new, r)
+            c = np.where(better, c_new, c)
+    mu = np.full(m, 1e-3)
+    for _ in range(iterations):
+        h = 1e-6 * (1.0 + np.abs(theta))
+        J = np.stack([(residuals(theta + h[:, l:l + 1] * np.eye(L)[l]) - r) / h[owner, l:l + 1] for l in range(L)], axis=2)
+        wgt = 1.0 / (1.0 + np.sum(r ** 2, axis=1) / scale ** 2)  # IRLS weights of the Cauchy loss
+        A = np.zeros((m, L, L))
+        g = np.zeros((m, L))
+        np.add.at(A, owner, np.einsum("kil,kin->kln", J, J) * wgt[:, None, None])
+        np.add.at(g, owner, np.einsum("kil,ki->kl", J, r) * wgt[:, None])
+        diag = np.einsum("mll->ml", A)
+        A_damped = A + (mu[:, None] * np.maximum(diag, 1e-300))[:, :, None] * np.eye(L)
+        step = -np.linalg.solve(A_damped, g[..., None])[..., 0]
+        cand = theta + step
+        r_new = residuals(cand)
+        c_new = cost(r_new)
+        better = c_new < c
+        theta = np.where(better[:, None], cand, theta)
+        keep = better[owner]
+        r = np.where(keep[:, None], r_new, r)
+        c = np.where(better, c_new, c)
+        mu = np.where(better, mu * 0.3, mu * 10.0)
     return theta
 
 

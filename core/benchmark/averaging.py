@@ -1,0 +1,102 @@
+"""`linea benchmark averaging`: how averaging and recovery scale with the number of cameras.
+
+Cameras sit on the straightest stretch of a real KITTI trajectory of each
+length (chosen by the smallest lateral spread), with facade and ground
+points, 0.5 px noise and RANSAC-estimated tensors. Reports the triplet count,
+ADMM iterations, wall time per stage and the position error before BA.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from ..evaluate import pose_errors
+from ..synthetic import KITTI_POSES, MeasureOptions, SceneOptions, make_scene, measure
+
+
+def straightest_window(n: int, sequences=("00", "06", "07")) -> tuple[str, int]:
+    """(sequence, start) of the n-frame window with the smallest lateral spread."""
+    best = (np.inf, "00", 0)
+    for seq in sequences:
+        C = np.loadtxt(KITTI_POSES / f"{seq}.txt").reshape(-1, 3, 4)[:, :, 3]
+        for start in range(0, max(len(C) - n, 0) + 1, max(n // 4, 1)):
+            w = C[start:start + n]
+            if len(w) < n:
+                continue
+            sv = np.linalg.svd(w - w.mean(0), compute_uv=False)
+            ratio = sv[1] / max(sv[0], 1e-12)
+            if ratio < best[0]:
+                best = (ratio, seq, start)
+    return best[1], best[2]
+
+
+def run_size(n: int, method: str, calibrated: bool = True, seed: int = 0, noise: float = 0.5) -> dict:
+    from ..graph.cover import CoverOptions, build_cover
+    from ..graph.tracks import build_tracks
+    from ..solver import SolverOptions, add_virtual_cameras, average_tensors, recover_models
+
+    seq, start = straightest_window(n)
+    scene = make_scene(SceneOptions(layout="kitti", n_cameras=n, n_points=60 * n, seed=seed,
+                                    kitti_sequence=seq, kitti_start=start))
+    graph = measure(scene, MeasureOptions(noise_px=noise, calibrated=calibrated, seed=seed, max_pairs_per_image=8))
+    tracks = build_tracks(graph)
+    options = SolverOptions()
+    t = {}
+    t0 = time.perf_counter()
+    cover = build_cover(graph, method, options.cover)
+    t["cover"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    virtual = add_virtual_cameras(graph, tracks, cover, calibrated, options) if method == "vc" else None
+    avg = average_tensors(graph, cover, virtual, options)
+    t["averaging"] = time.perf_counter() - t0
+    stages = {}
+    t0 = time.perf_counter()
+    models = recover_models(graph, tracks, avg, options, timings=stages)
+    t["recovery"] = stages.get("recovery", 0.0)
+    t["stitching"] = stages.get("stitching", 0.0)
+    t["triangulation"] = time.perf_counter() - t0 - t["recovery"] - t["stitching"]
+    m = models[0] if models else None
+    err = pose_errors(m.R, m.C, m.registered, scene.R, scene.C) if m is not None and m.metric else None
+    base = float(np.linalg.norm(np.diff(scene.C, axis=0), axis=1).mean())
+    return {
+        "n": n, "method": method, "kitti_sequence": seq, "kitti_start": start, "pairs": int(len(graph.pairs)),
+        "triplets": int(len(avg.triplets)), "virtual_cameras": 0 if virtual is None else int(virtual.n),
+        "iterations": int(avg.result.iterations), "converged": bool(avg.result.converged),
+        "time_s": t, "registered": 0 if m is None else int(m.n_registered),
+        "mean_position_error_m": None if err is None else err.mean_position, "mean_baseline_m": base,
+    }
+
+
+def add_parser(sub):
+    p = sub.add_parser("averaging", help="averaging + recovery time and error against the number of cameras")
+    p.add_argument("--sizes", type=int, nargs="+", default=[20, 100, 500, 2000])
+    p.add_argument("--methods", nargs="+", default=["r4", "vc"], choices=["r4", "vc", "gesfm"])
+    p.add_argument("--repeats", type=int, default=3, help="timing repeats; the table shows medians")
+    p.add_argument("--json", help="also write every number to this file")
+    p.set_defaults(func=main)
+    return p
+
+
+def main(a) -> int:
+    rows = []
+    print("| method | n | triplets | virtual | ADMM iters | cover s | averaging s | recovery s | stitching s | "
+          "avg+rec s | registered | pos. error before BA (m) | mean baseline (m) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for method in a.methods:
+        for n in a.sizes:
+            runs = [run_size(n, method, seed=0) for _ in range(a.repeats)]
+            med = {k: float(np.median([r["time_s"][k] for r in runs])) for k in runs[0]["time_s"]}
+            r = dict(runs[0], time_s_median=med, repeats=a.repeats)
+            rows.append(r)
+            e = r["mean_position_error_m"]
+            print(f"| {method} | {n} | {r['triplets']} | {r['virtual_cameras']} | {r['iterations']} | {med['cover']:.3f} | "
+                  f"{med['averaging']:.3f} | {med['recovery']:.3f} | {med['stitching']:.3f} | "
+                  f"{med['averaging'] + med['recovery'] + med['stitching']:.3f} | {r['registered']}/{n} | "
+                  f"{'-' if e is None else f'{e:.3f}'} | {r['mean_baseline_m']:.2f} |", flush=True)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(rows, f, indent=2)
+    return 0

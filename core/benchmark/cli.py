@@ -1,0 +1,12 @@
+"""The `linea benchmark` subcommands."""
+
+from __future__ import annotations
+
+
+def add_parser(sub):
+    p = sub.add_parser("benchmark", help="measure Linea against its peers")
+    bsub = p.add_subparsers(dest="suite", required=True)
+    from . import averaging
+
+    averaging.add_parser(bsub)
+    return p

@@ -1,0 +1,161 @@
+"""`linea reconstruct` and `linea benchmark`: the command-line contract of EVALUATION.md.
+
+User errors (bad input, nothing to reconstruct, Ctrl-C) end in one line on
+stderr and a non-zero exit code, never in a traceback:
+2 bad input, 3 nothing to reconstruct, 130 cancelled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from .errors import Cancelled, InputError, LineaError, ReconstructionError
+
+EXIT_INPUT, EXIT_RECONSTRUCTION, EXIT_CANCELLED = 2, 3, 130
+
+
+class StageProgress:
+    """A progress bar per stage on a terminal, plain log lines otherwise."""
+
+    def __init__(self, stream=sys.stderr):
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.stage = None
+        self.last = -1.0
+        self.t0 = time.perf_counter()
+
+    def __call__(self, stage: str, fraction: float, message: str = ""):
+        fraction = min(max(fraction, 0.0), 1.0)
+        if stage != self.stage:
+            self.finish()
+            self.stage, self.last, self.t0 = stage, -1.0, time.perf_counter()
+        if self.tty:
+            width = 30
+            done = int(round(fraction * width))
+            bar = "#" * done + "-" * (width - done)
+            line = f"\r{stage:<18} [{bar}] {100 * fraction:5.1f}%  {message[:60]:<60}"
+            self.stream.write(line)
+            self.stream.flush()
+        elif fraction - self.last >= 0.1 or fraction >= 1.0 and self.last < 1.0:
+            self.last = fraction
+            self.stream.write(f"[{stage}] {100 * fraction:.0f}% {message}\n")
+            self.stream.flush()
+
+    def finish(self):
+        if self.tty and self.stage is not None:
+            self.stream.write("\n")
+            self.stream.flush()
+        self.stage = None
+
+
+def _reconstruct_parser(sub):
+    from .graph.cover import CoverOptions
+
+    p = sub.add_parser("reconstruct", help="reconstruct an image folder, a COLMAP database or a track file")
+    p.add_argument("input", help="image folder, COLMAP database (.db) or track file (.mat)")
+    p.add_argument("--out", required=True, help="output folder (report.json, cameras.json, sparse/, points.ply)")
+    p.add_argument("--method", default="auto", choices=["auto", "vc", "r4", "gpsfm", "gesfm"],
+                   help="auto picks R4 for fully collinear input and VC otherwise")
+    cal = p.add_mutually_exclusive_group()
+    cal.add_argument("--calibration", help="KITTI calib.txt, 3x3 K.txt, or COLMAP cameras.txt/cameras.bin")
+    cal.add_argument("--focal", type=float, help="focal length in pixels (principal point at the image centre)")
+    cal.add_argument("--uncalibrated", action="store_true", help="ignore any intrinsics: projective reconstruction + self-calibration")
+    p.add_argument("--pairing", default="sequential", choices=["sequential", "exhaustive"])
+    p.add_argument("--overlap", type=int, default=10, help="sequential pairing: match each image with the next N")
+    p.add_argument("--no-ba", action="store_true", help="skip bundle adjustment")
+    p.add_argument("--threads", type=int, default=0, help="worker processes for features and matching (0: all cores)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (RANSAC, sampling); the run is deterministic for a seed")
+    p.add_argument("--angle-threshold", type=float, default=CoverOptions.angle_cos_threshold,
+                   help="a triplet is collinear when max |cos| of its translation angles is at least this")
+    p.add_argument("--epipole-threshold", type=float, default=CoverOptions.epipole_threshold,
+                   help="uncalibrated: a triplet is collinear when its epipole ratio is below this")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    return p
+
+
+def _options_from_args(a):
+    from .frontend.run import FrontendOptions
+    from .graph.cover import CoverOptions
+    from .pipeline import PipelineOptions
+    from .solver import SolverOptions
+
+    if a.overlap < 1:
+        raise InputError("--overlap must be at least 1")
+    threads = a.threads if a.threads > 0 else (os.cpu_count() or 1)
+    frontend = FrontendOptions(pairing=a.pairing, overlap=a.overlap, threads=threads)
+    cover = CoverOptions(angle_cos_threshold=a.angle_threshold, epipole_threshold=a.epipole_threshold)
+    return PipelineOptions(method=a.method, calibration=a.calibration, focal=a.focal, uncalibrated=a.uncalibrated,
+                           frontend=frontend, solver=SolverOptions(cover=cover, seed=a.seed),
+                           bundle_adjustment=not a.no_ba, seed=a.seed)
+
+
+def reconstruct(a) -> int:
+    from . import pipeline
+
+    out = Path(a.out)
+    if out.exists() and not a.overwrite:
+        raise InputError(f"{out} already exists (use --overwrite to replace it)")
+    options = _options_from_args(a)
+    progress = None if a.quiet else StageProgress()
+    # the front end's cache lives in the output folder; work on a copy so a failed run leaves it as it was
+    work = Path(tempfile.mkdtemp(prefix=".linea-cache-", dir=out.parent if out.parent.exists() else None))
+    try:
+        cache = work / pipeline.CACHE_FILES[0]
+        for name in pipeline.CACHE_FILES:
+            if (out / name).exists():
+                shutil.copy2(out / name, work / name)
+        result = pipeline.run(a.input, options, progress=progress, cache=cache)
+        if progress:
+            progress.finish()
+        pipeline.write_outputs(result, out, overwrite=a.overwrite, cache=cache)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    r = result.report()
+    print(f"{r['method']}: registered {r['n_registered']} of {r['n_images']} images, "
+          f"reprojection error {r['mean_reprojection_error_px']:.3f} px "
+          f"({r['mean_reprojection_error_px_before_ba']:.3f} px before BA), "
+          f"{r['triplets']['total']} triplets ({r['triplets']['collinear']} collinear, "
+          f"{r['triplets']['virtual_cameras']} virtual cameras), {r['timings_s']['total']:.1f} s -> {out}")
+    for note in result.notes:
+        print(f"note: {note}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="linea", description="Global structure from motion for collinear cameras.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _reconstruct_parser(sub)
+    from .benchmark.cli import add_parser as add_benchmark
+
+    add_benchmark(sub)
+    a = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
+    try:
+        if a.command == "reconstruct":
+            return reconstruct(a)
+        return a.func(a)
+    except InputError as e:
+        print(f"linea: error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    except ReconstructionError as e:
+        print(f"linea: cannot reconstruct: {e}", file=sys.stderr)
+        return EXIT_RECONSTRUCTION
+    except (Cancelled, KeyboardInterrupt):
+        print("linea: cancelled", file=sys.stderr)
+        return EXIT_CANCELLED
+    except LineaError as e:
+        print(f"linea: error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

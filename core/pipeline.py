@@ -1,0 +1,399 @@
+"""The staged pipeline: input -> features -> matching -> cover -> averaging -> recovery -> BA.
+
+One function per stage, with typed inputs and outputs, a progress callback
+`progress(stage, fraction, message)` and a cancel flag `cancel() -> bool`
+checked between (and, where it can be, inside) stages. `run` chains them and
+times each stage; the GUI calls the same stage functions from its worker
+threads, so a rerun after changing a cover option can skip the front end.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from . import __version__
+from .errors import Cancelled, InputError, ReconstructionError
+from .frontend.run import FrontendOptions
+from .graph.cover import TripletCover, build_cover
+from .graph.tracks import Tracks, build_tracks
+from .graph.viewgraph import ViewGraph
+from .model import Model
+from .solver import (Averaged, SolverOptions, add_virtual_cameras, average_tensors, calibrated_path, choose_method,
+                     recover_models)
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, float, str], None]
+STAGES = ("features", "matching", "cover", "averaging", "recovery", "bundle_adjustment")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
+
+
+@dataclass(frozen=True)
+class PipelineOptions:
+    """Everything `linea reconstruct` can be told. Defaults are the documented ones."""
+
+    method: str = "auto"  # auto | vc | r4 | gpsfm | gesfm
+    calibration: str | None = None  # KITTI calib.txt, 3x3 K.txt, COLMAP cameras.txt/.bin
+    focal: float | None = None  # pixels; principal point at the image centre
+    uncalibrated: bool = False
+    frontend: FrontendOptions = field(default_factory=FrontendOptions)
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    bundle_adjustment: bool = True
+    seed: int = 0
+
+
+@dataclass
+class Inputs:
+    """What the input stage read: the viewing graph, tracks, and where things came from."""
+
+    kind: str  # images | database | tracks
+    path: Path
+    graph: ViewGraph
+    tracks: Tracks
+    calibration_source: str
+    images_dir: Path | None = None
+    timings: dict = field(default_factory=dict)
+
+
+@dataclass
+class Result:
+    """A finished run: every stage's output, kept for the report, the export and the GUI."""
+
+    inputs: Inputs
+    method: str
+    decision: dict
+    cover: TripletCover
+    averaged: Averaged
+    models_before_ba: list[Model]
+    models: list[Model]
+    timings: dict
+    options: PipelineOptions
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def calibrated(self) -> bool:
+        return self.averaged.calibrated
+
+    def report(self) -> dict:
+        from .io.output import build_report
+
+        g = self.inputs.graph
+        n_reg = int(sum(m.n_registered for m in self.models))
+        err = _mean_error(self.models)
+        err0 = _mean_error(self.models_before_ba)
+        v = self.averaged.virtual
+        extra = {
+            "input": {"kind": self.inputs.kind, "path": str(self.inputs.path)},
+            "calibration_source": self.inputs.calibration_source,
+            "method_decision": self.decision,
+            "averaging": {"setting": self.averaged.method, "iterations": self.averaged.result.iterations,
+                          "converged": self.averaged.result.converged,
+                          "triplets_averaged": int(len(self.averaged.triplets))},
+            "models": [{"n_registered": m.n_registered, "n_points": int(len(m.points)),
+                        "mean_reprojection_error_px": m.mean_reprojection_error(), **_focal_info(m)}
+                       for m in self.models],
+            "unregistered": [g.names[i] for i in np.flatnonzero(~_registered(self.models, g.n_images))],
+            "n_pairs": int(len(g.pairs)), "n_tracks": int(self.inputs.tracks.n_tracks),
+            "bundle_adjustment": self.options.bundle_adjustment, "seed": self.options.seed,
+            "notes": self.notes,
+        }
+        tri = dict(self.cover.summary(), virtual_cameras=0 if v is None else int(v.n))
+        return build_report(self.method, self.calibrated, g.n_images, n_reg, err, err0, self.timings, tri,
+                            version=__version__, **extra)
+
+
+def _mean_error(models: list[Model]) -> float:
+    e = [m.reprojection_errors() for m in models]
+    e = np.concatenate(e) if e else np.zeros(0)
+    return float(e.mean()) if len(e) else float("nan")
+
+
+def _registered(models, n):
+    r = np.zeros(n, bool)
+    for m in models:
+        r |= m.registered
+    return r
+
+
+def _focal_info(m: Model) -> dict:
+    if m.K is None or not m.metric:
+        return {}
+    f = 0.5 * (m.K[m.registered, 0, 0] + m.K[m.registered, 1, 1])
+    return {"focal_px_median": float(np.median(f))} if len(f) else {}
+
+
+def _stage_progress(progress: Progress | None, stage: str):
+    if progress is None:
+        return None
+    return lambda fraction, message="": progress(stage, float(fraction), message)
+
+
+def _check(cancel):
+    if cancel is not None and cancel():
+        raise Cancelled("cancelled")
+
+
+# ---------------------------------------------------------------------------
+# stage 1: input (images -> features + matching; or a database; or a track file)
+
+
+def input_kind(path: Path) -> str:
+    if path.is_dir():
+        return "images"
+    suffix = path.suffix.lower()
+    if suffix == ".db":
+        return "database"
+    if suffix == ".mat":
+        return "tracks"
+    if not path.exists():
+        raise InputError(f"{path}: no such file or folder")
+    raise InputError(f"{path}: not an image folder, a COLMAP database (.db) or a track file (.mat)")
+
+
+def resolve_intrinsics(options: PipelineOptions, names, paths, sizes) -> tuple[np.ndarray | None, str]:
+    """K per image and where it came from: file, focal, EXIF, or none (uncalibrated)."""
+    from .io.calibration import K_from_focal, read_calibration
+
+    given = [options.calibration is not None, options.focal is not None, options.uncalibrated]
+    if sum(given) > 1:
+        raise InputError("give at most one of --calibration, --focal and --uncalibrated")
+    n = len(names)
+    if options.uncalibrated:
+        return None, "none (--uncalibrated)"
+    if options.calibration is not None:
+        return read_calibration(options.calibration, n, sizes), f"file {options.calibration}"
+    if options.focal is not None:
+        if not np.isfinite(options.focal) or options.focal <= 0:
+            raise InputError(f"--focal must be a positive number of pixels, got {options.focal}")
+        return K_from_focal(float(options.focal), sizes), f"--focal {options.focal:g} px"
+    if paths is not None:
+        from .io.exif import intrinsics_from_exif
+
+        K = intrinsics_from_exif(paths, sizes)
+        if K is not None:
+            return K, "EXIF focal length"
+    return None, "none found (no --calibration, --focal or EXIF): uncalibrated"
+
+
+def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), progress: Progress | None = None,
+               cancel=None, cache: str | Path | None = None) -> Inputs:
+    """Read the input and build its viewing graph and tracks (features and matching for images)."""
+    path = Path(path)
+    kind = input_kind(path)
+    t0 = time.perf_counter()
+    if kind == "images":
+        from .frontend.run import extract_and_match
+        from .io.images import list_images
+
+        images = list_images(path)
+        K, source = resolve_intrinsics(options, images.names, images.paths, images.sizes)
+        _check(cancel)
+        fe = replace(options.frontend)
+        cb = None
+        if progress is not None:
+            def cb(fraction, message=""):
+                stage = "matching" if "match" in message.lower() or "pair" in message.lower() else "features"
+                progress(stage, fraction, message)
+        graph = extract_and_match(images, K, fe, progress=cb, cancel=cancel, cache=cache)
+        timings = dict(graph.info.get("timings_s", {}))
+        images_dir = path
+    elif kind == "database":
+        from .io.colmap_db import read_database
+
+        K = None
+        source = "COLMAP database cameras"
+        if options.calibration is not None or options.focal is not None or options.uncalibrated:
+            names, sizes = _database_images(path)
+            K, source = resolve_intrinsics(options, names, None, sizes)
+        graph = read_database(path, K=K, calibrated=False if options.uncalibrated else None,
+                              threads=options.frontend.threads, progress=_stage_progress(progress, "matching"),
+                              cancel=cancel)
+        if graph.calibrated and K is None:
+            source = "COLMAP database cameras (prior focal lengths)"
+        elif not graph.calibrated and K is None:
+            source = "none (the database cameras carry no trusted focal length): uncalibrated"
+        timings = {"features": 0.0, "matching": time.perf_counter() - t0}
+        images_dir = None
+    else:
+        from .io.tracks_mat import read_tracks_mat
+
+        graph, tracks = read_tracks_mat(path)
+        source = "none (track files are uncalibrated)"
+        timings = {"features": 0.0, "matching": time.perf_counter() - t0}
+        return Inputs(kind, path, graph, tracks, source, None, timings)
+    _check(cancel)
+    if len(graph.pairs) == 0:
+        raise ReconstructionError(f"{path}: no image pair could be matched and verified (no overlap?)")
+    tracks = build_tracks(graph)
+    return Inputs(kind, path, graph, tracks, source, images_dir, timings)
+
+
+def _database_images(path: Path):
+    """Names and sizes of a database's images, in Linea's (natural sort) order."""
+    import sqlite3
+
+    con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    try:
+        rows = con.execute("SELECT images.name, cameras.width, cameras.height FROM images JOIN cameras "
+                           "ON images.camera_id = cameras.camera_id").fetchall()
+    except sqlite3.Error as e:
+        raise InputError(f"{path}: not a COLMAP database ({e})") from None
+    finally:
+        con.close()
+    from .io.images import natural_key
+
+    rows.sort(key=lambda r: natural_key(r[0]))
+    return [r[0] for r in rows], np.array([[r[1], r[2]] for r in rows], float)
+
+
+# ---------------------------------------------------------------------------
+# stages 2-4: cover, averaging, recovery
+
+
+def make_cover(graph: ViewGraph, options: PipelineOptions, progress=None) -> tuple[str, dict, TripletCover]:
+    """Pick the method (auto) and build its triplet cover."""
+    method = options.method
+    decision = {"picked": method, "reason": "given with --method"}
+    if method == "auto":
+        method, decision = choose_method(graph, options.solver.cover)
+    calibrated_path(graph, method)  # fails early when gesfm has no calibration
+    cover = build_cover(graph, method, options.solver.cover, progress=_stage_progress(progress, "cover"))
+    cover.decision = decision
+    if not cover.kept.any():
+        raise ReconstructionError(f"the {method} triplet cover is empty: no usable triplet of images"
+                                  + (" (every triplet is collinear: try --method vc or r4)" if method in ("gpsfm", "gesfm") else ""))
+    return method, decision, cover
+
+
+def run_averaging(inputs: Inputs, cover: TripletCover, options: PipelineOptions, progress=None, cancel=None) -> Averaged:
+    graph = inputs.graph
+    virtual = None
+    if cover.method == "vc":
+        virtual = add_virtual_cameras(graph, inputs.tracks, cover, calibrated_path(graph, "vc"), options.solver)
+    return average_tensors(graph, cover, virtual, options.solver, progress=_stage_progress(progress, "averaging"),
+                           cancel=cancel)
+
+
+def run_recovery(inputs: Inputs, averaged: Averaged, options: PipelineOptions) -> list[Model]:
+    models = recover_models(inputs.graph, inputs.tracks, averaged, options.solver)
+    if not models:
+        raise ReconstructionError("no group of 3 or more cameras could be stitched together")
+    return models
+
+
+# ---------------------------------------------------------------------------
+# stage 5: refinement (BA; projective BA and metric upgrade when uncalibrated)
+
+
+def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=None) -> tuple[list[Model], list[str]]:
+    """Bundle-adjust each model. Projective models are refined, upgraded to metric, then refined again."""
+    from .refine.euclidean import bundle_adjust
+
+    out, notes = [], []
+    for k, m in enumerate(models):
+        _check(cancel)
+        if progress:
+            progress("bundle_adjustment", k / len(models), f"model {k + 1} of {len(models)}")
+        if not m.metric:
+            m = _upgrade(m, options, cancel)
+            if options.bundle_adjustment:
+                m = bundle_adjust(m, refine_focal=True, cancel=cancel)
+        elif options.bundle_adjustment:
+            m = bundle_adjust(m, refine_focal=False, cancel=cancel)
+        out.append(m)
+    return out, notes
+
+
+def _upgrade(m: Model, options: PipelineOptions, cancel) -> Model:
+    """Projective BA (when enabled), then self-calibration to a Euclidean model."""
+    from .refine.projective import ProjectiveBAOptions, projective_bundle_adjust
+    from .refine.selfcalib import metric_upgrade
+    from .recovery.triangulate import to_euclidean, triangulate
+
+    P, X = m.P, m.points
+    if options.bundle_adjustment:
+        r = projective_bundle_adjust(P, X, m.tracks, ProjectiveBAOptions(), cancel=cancel)
+        P, X = r.P, r.X
+    up = metric_upgrade(P, m.sizes, X)
+    from .geometry import projection_from_pose
+
+    Pm = np.full_like(P, np.nan)
+    reg = m.registered
+    Pm[reg] = projection_from_pose(up.K[reg], up.R[reg], up.C[reg])
+    Xh, _ = triangulate(Pm, m.tracks, reg)
+    pts = to_euclidean(Xh)
+    good = np.all(np.isfinite(pts), axis=1)
+    t = m.tracks.select(good)
+    colors = None if m.colors is None else m.colors[good]
+    info = dict(m.info, metric_upgrade={"focal_px": float(np.median(up.K[reg, 0, 0]))})
+    return Model(m.names, m.sizes, reg, Pm, pts[good], t, K=up.K, R=up.R, C=up.C, colors=colors, metric=True, info=info)
+
+
+# ---------------------------------------------------------------------------
+# the whole run
+
+
+def run(path: str | Path, options: PipelineOptions = PipelineOptions(), progress: Progress | None = None,
+        cancel=None, cache: str | Path | None = None) -> Result:
+    """Reconstruct `path` (image folder, COLMAP database or track file)."""
+    t_start = time.perf_counter()
+    inputs = load_input(path, options, progress, cancel, cache)
+    timings = {"features": inputs.timings.get("features", 0.0), "matching": inputs.timings.get("matching", 0.0)}
+    _check(cancel)
+    t = time.perf_counter()
+    method, decision, cover = make_cover(inputs.graph, options, progress)
+    timings["cover"] = time.perf_counter() - t
+    _check(cancel)
+    t = time.perf_counter()
+    averaged = run_averaging(inputs, cover, options, progress, cancel)
+    timings["averaging"] = time.perf_counter() - t
+    _check(cancel)
+    t = time.perf_counter()
+    before = run_recovery(inputs, averaged, options)
+    timings["recovery"] = time.perf_counter() - t
+    _check(cancel)
+    t = time.perf_counter()
+    models, notes = refine(before, options, progress, cancel)
+    timings["bundle_adjustment"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t_start
+    if len(models) > 1:
+        notes.append(f"the viewing graph falls apart: {len(models)} separate models")
+    return Result(inputs, method, decision, cover, averaged, before, models, timings, options, notes)
+
+
+CACHE_FILES = ("database.db", "database.db.linea.json", "database.db.colors.npz")
+
+
+def cache_path(out: str | Path) -> Path:
+    """Where features and matches of a run into `out` are cached: its COLMAP database."""
+    return Path(out) / CACHE_FILES[0]
+
+
+def write_outputs(result: Result, out: str | Path, overwrite: bool = False, cache: str | Path | None = None) -> Path:
+    """report.json, cameras.json, points.ply and sparse/ in `out`, written atomically.
+
+    The front end's cache (a COLMAP database with Linea's notes beside it),
+    when given, is copied in too, so the next run into `out` reuses it.
+    """
+    import shutil
+
+    from .io.output import atomic_output_dir, write_cameras_json, write_points, write_report, write_sparse_models
+
+    with atomic_output_dir(out, overwrite=overwrite) as tmp:
+        write_report(tmp / "report.json", result.report())
+        write_cameras_json(tmp / "cameras.json", result.models, result.models_before_ba, result.calibrated)
+        write_points(tmp / "points.ply", result.models)
+        write_sparse_models(tmp / "sparse", result.models)
+        if cache is not None:
+            src = Path(cache)
+            for name in CACHE_FILES:
+                f = src.parent / name.replace(CACHE_FILES[0], src.name)
+                if f.exists():
+                    shutil.copy2(f, tmp / name)
+    return Path(out)
