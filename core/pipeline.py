@@ -294,18 +294,21 @@ def run_recovery(inputs: Inputs, averaged: Averaged, options: PipelineOptions) -
 def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=None) -> tuple[list[Model], list[str]]:
     """Bundle-adjust each model. Projective models are refined, upgraded to metric, then refined again."""
     from .refine.euclidean import bundle_adjust
+    from .refine.filtering import clean
 
     out, notes = [], []
     for k, m in enumerate(models):
         _check(cancel)
         if progress:
             progress("bundle_adjustment", k / len(models), f"model {k + 1} of {len(models)}")
+        refine_focal = not m.metric
         if not m.metric:
             m = _upgrade(m, options, cancel)
-            if options.bundle_adjustment:
-                m = bundle_adjust(m, refine_focal=True, cancel=cancel)
-        elif options.bundle_adjustment:
-            m = bundle_adjust(m, refine_focal=False, cancel=cancel)
+        if options.bundle_adjustment:
+            # two rounds, as COLMAP does: BA, drop observations off by more than 4 px, BA again
+            m = bundle_adjust(m, refine_focal=refine_focal, cancel=cancel)
+            m = bundle_adjust(clean(m, max_error_px=4.0), refine_focal=refine_focal, cancel=cancel)
+            m = clean(m, max_error_px=4.0)
         out.append(m)
     return out, notes
 

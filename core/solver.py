@@ -25,6 +25,7 @@ from .graph.viewgraph import ViewGraph, pair_correspondences
 from .model import Model
 from .recovery.stitch import Stitched, stitch
 from .recovery.triangulate import to_euclidean, triangulate
+from .refine.filtering import clean, observation_errors
 from .recovery.triplets import recover_euclidean, recover_projective
 
 METHODS = ("auto", "vc", "r4", "gpsfm", "gesfm")
@@ -68,9 +69,11 @@ def calibrated_path(graph: ViewGraph, method: str) -> bool:
 def choose_method(graph: ViewGraph, options: CoverOptions = CoverOptions()) -> tuple[str, dict]:
     """`auto`: R4 when every candidate triplet is collinear, VC otherwise. Returns the pick and why."""
     n = graph.n_images
-    w = 1.0 / np.maximum(graph.n_inliers, 1)
+    strong = graph.n_inliers >= options.min_inliers
+    pairs = graph.pairs[strong]
+    w = 1.0 / np.maximum(graph.n_inliers[strong], 1)
     k = options.n_trees_e if graph.calibrated else options.n_trees_f
-    cand = triangles(graph.pairs[spanning_tree_union(graph.pairs, w, n, k)], n)
+    cand = triangles(pairs[spanning_tree_union(pairs, w, n, k)], n)
     if len(cand) == 0:
         raise ReconstructionError("the viewing graph has no triplet of mutually matched images")
     ratio, cos, col = measure_triplets(graph, cand, options)
@@ -257,8 +260,10 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
             info["virtual_centres"] = part.C[~real].tolist()
         info["virtual_nodes"] = virt.tolist()
     colors = _track_colors(graph, t)
-    return Model(list(graph.names), graph.sizes.copy(), registered, P, X, t, K=K, R=R, C=C, colors=colors,
-                 metric=avg.calibrated, info=info)
+    model = Model(list(graph.names), graph.sizes.copy(), registered, P, X, t, K=K, R=R, C=C, colors=colors,
+                  metric=avg.calibrated, info=info)
+    # before BA the cameras are only approximate: keep generous thresholds, BA tightens them
+    return clean(model, max_error_px=max(8.0, 3.0 * float(np.median(observation_errors(model, X)))) if len(X) else 8.0)
 
 
 def _track_colors(graph: ViewGraph, t: Tracks) -> np.ndarray | None:

@@ -35,17 +35,24 @@ SETTINGS = {
 
 @dataclass(frozen=True)
 class AveragingOptions:
-    """ADMM settings. `data_weight` is the lambda of the data term relative to a unit ADMM weight."""
+    """ADMM settings. `data_weight` is the lambda of the data term relative to a unit ADMM weight.
 
-    data_weight: float = 0.001
-    max_iterations: int = 1000
+    Defaults were chosen on real KITTI frames (06, 0-9 and 10-29) and
+    synthetic KITTI trajectories with 0.5 px noise: lambda 0.01 (the
+    reference code's 0.001 gave equal or worse positions), residual
+    balancing of the penalty (it halved the iterations of several runs), and
+    a relative tolerance of 1e-5, below which positions stopped improving.
+    """
+
+    data_weight: float = 0.01
+    max_iterations: int = 500
     min_iterations: int = 5
-    tolerance: float = 1e-6  # relative primal and dual residuals
+    tolerance: float = 1e-5  # relative primal and dual residuals
     irls: bool = False  # reweight triplets by 1 / ||X_k - F_hat_k|| against outlier tensors
     irls_every: int = 10
     irls_floor: float = 1e-3
     relaxation: float = 1.0  # over-relaxation alpha in [1, 1.8]
-    adaptive_rho: bool = False  # residual balancing of the penalty
+    adaptive_rho: bool = True  # residual balancing of the penalty
 
 
 @dataclass
@@ -57,6 +64,7 @@ class AveragingResult:
     dual: list[float] = field(default_factory=list)
     weights: np.ndarray | None = None  # final triplet weights
     triplet_residual: np.ndarray | None = None  # ||Y_k - F_hat_k|| / ||F_hat_k||
+    triplet_distance: np.ndarray | None = None  # ||X_k - F_hat_k|| / ||F_hat_k||: from the last projection
 
 
 def _scatter_matrix(tp: np.ndarray, n_pairs: int) -> csr_matrix:
@@ -131,4 +139,5 @@ def average(F_hat: PairBlocks, triplets: np.ndarray, method: str,
             break
     Yk = assemble_triplets(Y, tp)
     res = np.linalg.norm(Yk - Fk, axis=(1, 2)) / np.maximum(fk_norm, 1e-300)
-    return AveragingResult(F_hat.copy(Y), it, converged, primal, dual, w, res)
+    dist = np.linalg.norm(X - Fk, axis=(1, 2)) / np.maximum(fk_norm, 1e-300)
+    return AveragingResult(F_hat.copy(Y), it, converged, primal, dual, w, res, dist)

@@ -22,6 +22,21 @@ def project_rank(Z: np.ndarray, rank: int) -> np.ndarray:
     return (Vk * wk[..., None, :]) @ np.swapaxes(Vk, -1, -2)
 
 
+def project_signature(Z: np.ndarray, n_pos: int, n_neg: int) -> np.ndarray:
+    """Keep the n_pos largest positive and the n_neg most negative eigenvalues.
+
+    The nearest symmetric matrix with at most n_pos positive and n_neg
+    negative eigenvalues: a consistent n-view F has exactly 3 and 3 (2 and 2
+    when collinear), and plain rank truncation can keep 4 of one sign.
+    """
+    w, V = np.linalg.eigh(_sym(Z))  # ascending
+    keep = np.concatenate([np.arange(n_neg), np.arange(w.shape[-1] - n_pos, w.shape[-1])])
+    wk = w[..., keep]
+    wk = np.where(np.arange(len(keep)) < n_neg, np.minimum(wk, 0.0), np.maximum(wk, 0.0))
+    Vk = V[..., keep]
+    return (Vk * wk[..., None, :]) @ np.swapaxes(Vk, -1, -2)
+
+
 def project_paired(Z: np.ndarray, n_pairs: int) -> np.ndarray:
     """Essential spectrum: pair the k-th largest positive eigenvalue with the k-th most
     negative one, set both to +/- their mean magnitude, and drop the rest.
@@ -47,6 +62,8 @@ def project_essential_blocks(B: np.ndarray) -> np.ndarray:
 PROJECTIONS = {
     "rank6": lambda Z: project_rank(Z, 6),
     "rank4": lambda Z: project_rank(Z, 4),
+    "signature33": lambda Z: project_signature(Z, 3, 3),
+    "signature22": lambda Z: project_signature(Z, 2, 2),
     "essential6": lambda Z: project_paired(Z, 3),
     "essential4": lambda Z: project_paired(Z, 2),
 }

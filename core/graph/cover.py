@@ -27,7 +27,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
 
 from ..averaging.admm import AveragingOptions, average
-from ..averaging.nview import PairBlocks
+from ..averaging.nview import PairBlocks, hartley_normalisers, normalise_blocks
 from ..recovery.stitch import triplet_adjacency
 from .collinearity import angle_cos, epipole_ratio, pseudo_intrinsics, triplet_epipoles
 from .viewgraph import ViewGraph
@@ -39,13 +39,21 @@ METHODS = ("vc", "r4", "gpsfm", "gesfm")
 class CoverOptions:
     """How the cover is built. Thresholds default to the reference values."""
 
-    n_trees_f: int = 5  # edge-disjoint spanning trees for fundamental matrices
-    n_trees_e: int = 8  # essential matrices are less constrained per triplet: use more
+    # Edge-disjoint spanning trees whose triangles are the candidates. On real KITTI frames
+    # (06, 0-9 and 10-29) VC with 3 trees was as accurate after BA as with 5 or 8 and
+    # averaged 5-8x faster (fewer virtual cameras); F keeps the reference's 5.
+    n_trees_f: int = 5
+    n_trees_e: int = 3
     epipole_threshold: float = 0.03  # collinear when the epipole ratio is below this
     angle_cos_threshold: float = 0.985  # collinear when max |cos| is at least this (about 10 deg)
     error_iterations: int = 20  # short single-triplet ADMM for the error score
-    prune: str = "bad"  # none | bad (drop triplets above max_error) | all (a minimal cover)
-    max_error: float = 0.3  # relative tensor change a triplet needs to become consistent
+    prune: str = "bad"  # none | bad (drop outlier triplets) | all (a minimal cover)
+    # A triplet is an outlier when its error score (the relative change that makes it consistent)
+    # exceeds bad_error_factor x the median score of the cover, and max_error absolutely: noisy
+    # but sound triplets score near the noise level (1-3 % on House), broken ones 10-20 %.
+    bad_error_factor: float = 3.0
+    max_error: float = 0.02
+    min_inliers: int = 15  # pairs with fewer verified matches take part in no triplet
     full_cover_max_edges: int = 20000  # above this, the full cover is a wider tree union
     sequence_order: bool = True  # R4: images are a sequence in their given order
 
@@ -155,7 +163,13 @@ def measure_triplets(graph: ViewGraph, triplets: np.ndarray, options: CoverOptio
 
 
 def triplet_errors(blocks: PairBlocks, triplets: np.ndarray, method: str, iterations: int) -> np.ndarray:
-    """Error score of each triplet alone: how far a short ADMM must move its tensors."""
+    """Error score of each triplet alone: how far its tensors are from a consistent triplet.
+
+    A short ADMM on each triplet by itself, with a unit data weight so that
+    it nears the projection of the measured triplet onto the constraint set
+    within a few iterations; the score is the relative distance between the
+    measured and the consistent triplet.
+    """
     m = len(triplets)
     if m == 0:
         return np.zeros(0)
@@ -164,8 +178,9 @@ def triplet_errors(blocks: PairBlocks, triplets: np.ndarray, method: str, iterat
     pairs = np.concatenate([np.stack([3 * k, 3 * k + 1], 1), np.stack([3 * k, 3 * k + 2], 1), np.stack([3 * k + 1, 3 * k + 2], 1)])
     own = PairBlocks(3 * m, pairs, np.concatenate([blocks.blocks[tp[:, 0]], blocks.blocks[tp[:, 1]], blocks.blocks[tp[:, 2]]]))
     local = np.stack([3 * k, 3 * k + 1, 3 * k + 2], 1)
-    res = average(own, local, method, AveragingOptions(max_iterations=iterations, tolerance=0.0))
-    return res.triplet_residual
+    res = average(own, local, method, AveragingOptions(data_weight=1.0, max_iterations=iterations, tolerance=0.0,
+                                                       adaptive_rho=False))
+    return res.triplet_distance
 
 
 # ---------------------------------------------------------------------------
@@ -247,15 +262,17 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}")
     n = graph.n_images
-    calibrated = graph.calibrated
-    w = 1.0 / np.maximum(graph.n_inliers, 1)
+    calibrated = graph.calibrated and method != "gpsfm"
+    strong = np.flatnonzero(graph.n_inliers >= options.min_inliers)  # a weak pair's tensor is unreliable
+    pairs = graph.pairs[strong]
+    w = 1.0 / np.maximum(graph.n_inliers[strong], 1)
     k = options.n_trees_e if calibrated else options.n_trees_f
-    cand_edges = spanning_tree_union(graph.pairs, w, n, k)
+    cand_edges = strong[spanning_tree_union(pairs, w, n, k)]
     cand = triangles(graph.pairs[cand_edges], n)
-    if len(graph.pairs) > options.full_cover_max_edges:
-        full = triangles(graph.pairs[spanning_tree_union(graph.pairs, w, n, 3 * k)], n)
+    if len(pairs) > options.full_cover_max_edges:
+        full = triangles(pairs[spanning_tree_union(pairs, w, n, 3 * k)], n)
     else:
-        full = triangles(graph.pairs, n)
+        full = triangles(pairs, n)
     seq = np.zeros((0, 3), int)
     if method == "r4":
         seq = np.stack([np.arange(n - 2), np.arange(1, n - 1), np.arange(2, n)], 1) if n >= 3 else seq
@@ -278,6 +295,8 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
     if progress:
         progress(0.2, f"{len(cand)} candidate triplets, {len(allt)} in the full cover")
     ratio, cos, collinear = measure_triplets(graph, allt, options)
+    if method == "gpsfm":  # the reference: the epipole ratio alone decides for fundamental matrices
+        collinear = ratio < options.epipole_threshold
     avg_method = {"vc": "gesfm" if calibrated else "gpsfm", "gpsfm": "gpsfm", "gesfm": "gesfm",
                   "r4": "r4e" if calibrated else "r4f"}[method]
     adj = _triplet_graph(allt, n)
@@ -308,14 +327,18 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
     # error scores for the cover's triplets only: the full cover can be far larger
     if progress:
         progress(0.5, "triplet error scores")
-    blocks = PairBlocks(n, graph.pairs, graph.tensors()).unit_frobenius()
+    if calibrated:
+        blocks = PairBlocks(n, graph.pairs, graph.E).unit_frobenius()
+    else:  # pixel F blocks are badly scaled: score them in Hartley-normalised coordinates
+        blocks = normalise_blocks(PairBlocks(n, graph.pairs, graph.F), hartley_normalisers(graph.keypoints, graph.sizes))
     error = np.full(len(allt), np.nan)
     error[kept] = triplet_errors(blocks, allt[kept], avg_method, options.error_iterations)
     if options.prune != "none" and method != "r4":
         order = np.flatnonzero(kept)[np.argsort(-error[kept])]
         if options.prune == "bad":
-            order = order[error[order] > options.max_error]
-            why = f"pruned: error {{:.3f}} above {options.max_error}"
+            limit = max(options.max_error, options.bad_error_factor * float(np.median(error[kept])) if kept.any() else 0.0)
+            order = order[error[order] > limit]
+            why = f"pruned: error {{:.3f}} above {limit:.3f} ({options.bad_error_factor:g} x the median)"
         else:
             why = "pruned: superfluous (error {:.3f})"
         kept2 = _prune(kept, order, allt, n, adj)

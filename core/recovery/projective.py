@@ -158,11 +158,33 @@ def solve_third_camera(Pa, Pb, Mc, B, owner, xa, xb, xc, n_triplets: int, robust
 
 
 def triangulate_views(P: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Linear triangulation from v views, batched: P (k, v, 3, 4), x (k, v, 3) -> unit X (k, 4)."""
+    """Linear triangulation from v views, batched: P (k, v, 3, 4), x (k, v, 3) -> X (k, 4) with w = 1.
+
+    Solves the DLT rows for (X, Y, Z) with w fixed to 1, through 3x3 normal
+    equations inverted in closed form: a batched SVD of the (2v x 4) systems
+    costs about 13 us per point here, this a fraction of that. Points at
+    infinity are not needed where this is used (cost evaluation in a finite
+    frame).
+    """
     xd = x[..., :2] / x[..., 2:3]
     A = np.concatenate([xd[..., 0:1] * P[..., 2, :] - P[..., 0, :], xd[..., 1:2] * P[..., 2, :] - P[..., 1, :]], axis=1)
     A /= np.maximum(np.linalg.norm(A, axis=2, keepdims=True), 1e-300)
-    return np.linalg.svd(A)[2][:, -1]
+    M = np.einsum("kri,krj->kij", A[..., :3], A[..., :3])
+    b = -np.einsum("kri,kr->ki", A[..., :3], A[..., 3])
+    X = _solve3(M, b)
+    return np.concatenate([X, np.ones((len(X), 1))], axis=1)
+
+
+def _solve3(M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched 3x3 solve by the adjugate (M symmetric positive semi-definite here)."""
+    a, b_, c = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
+    d, e, f = M[:, 1, 1], M[:, 1, 2], M[:, 2, 2]
+    A11, A12, A13 = d * f - e * e, c * e - b_ * f, b_ * e - c * d
+    A22, A23, A33 = a * f - c * c, b_ * c - a * e, a * d - b_ * b_
+    det = a * A11 + b_ * A12 + c * A13
+    det = np.where(np.abs(det) < 1e-300, 1e-300, det)
+    adj = np.stack([np.stack([A11, A12, A13], -1), np.stack([A12, A22, A23], -1), np.stack([A13, A23, A33], -1)], -2)
+    return np.einsum("kij,kj->ki", adj, b) / det[:, None]
 
 
 def _three_view_residuals(Pa, Pb, Pc, owner, xs):
@@ -235,6 +257,32 @@ def refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc, iterations: int
         c = np.where(better, c_new, c)
         mu = np.where(better, mu * 0.3, mu * 10.0)
     return theta
+
+
+def a_from_fundamental(Pa: np.ndarray, Mc: np.ndarray, ec: np.ndarray, Fca: np.ndarray) -> np.ndarray:
+    """The a of P_c = M_c + e_c a^T that makes (P_c, P_a) agree with F_ca (general position).
+
+    A camera pair agrees with F when P_c^T F_ca P_a is skew-symmetric (Hartley
+    and Zisserman, result 9.12): 10 equations, linear in a, solved by least
+    squares per triplet. (The pair (c, b) agrees for every a by construction.)
+    """
+    B = Fca @ Pa  # (m, 3, 4)
+    C = np.swapaxes(Mc, 1, 2) @ B  # (m, 4, 4)
+    g = np.einsum("mri,mr->mi", B, ec)  # (m, 4): S = C + a g^T
+    iu, ju = np.triu_indices(4)
+    rhs = -(C[:, iu, ju] + C[:, ju, iu])  # (m, 10)
+    E = np.eye(4)
+    A = E[None, iu, :] * g[:, ju, None] + E[None, ju, :] * g[:, iu, None]  # (m, 10, 4)
+    return _lstsq_batched(A, rhs)
+
+
+def _lstsq_batched(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Least squares per batch through the normal equations, rows pre-scaled."""
+    s = np.maximum(np.linalg.norm(A, axis=2, keepdims=True), 1e-300)
+    A, b = A / s, b / s[..., 0]
+    AtA = np.einsum("mri,mrj->mij", A, A)
+    AtA += 1e-14 * np.trace(AtA, axis1=1, axis2=2)[:, None, None] * np.eye(A.shape[2])
+    return np.linalg.solve(AtA, np.einsum("mri,mr->mi", A, b)[..., None])[..., 0]
 
 
 def collinear_basis(ec: np.ndarray) -> np.ndarray:

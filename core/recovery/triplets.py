@@ -14,7 +14,8 @@ import numpy as np
 from ..averaging.nview import PairBlocks
 from ..geometry import fundamental_from_cameras, skew
 from .euclidean import relative_poses, triplet_poses
-from .projective import cameras_collinear_canonical, cameras_general, collinear_basis, solve_third_camera
+from .projective import (a_from_fundamental, cameras_collinear_canonical, cameras_general, collinear_basis,
+                         refine_third_camera, solve_third_camera)
 
 
 @dataclass
@@ -45,31 +46,53 @@ def _upper(M: np.ndarray) -> np.ndarray:
 
 
 def recover_projective(Y: PairBlocks, triplets: np.ndarray, collinear: np.ndarray,
-                       tri_corr: tuple | None) -> TripletCameras:
-    """Projective cameras per triplet. tri_corr = (owner, xa, xb, xc) homogeneous normalised points."""
+                       tri_corr: tuple | None, min_matches: int = 6) -> TripletCameras:
+    """Projective cameras per triplet. tri_corr = (owner, xa, xb, xc) homogeneous normalised points.
+
+    Triplets with 3-view matches use the canonical frame of their first
+    pair (P_b = [I | 0], P_a from F_ab) and P_c = M_c + e_c a^T, with a from
+    F_ac in general position or from the matches when collinear, then
+    polished on the matches' reprojection error. Recovering a thin triangle
+    from its three tensors alone is ill-conditioned (on House, tens of
+    pixels of triplet reprojection error), and the matches pin it down.
+    Triplets without matches (those of virtual cameras) use the eigenvector
+    factorisation of the rank-6 matrix.
+    """
     t = np.sort(triplets, axis=1)
     m = len(t)
     M = Y.triplet_matrices(t)
     P = np.full((m, 3, 3, 4), np.nan)
     col = np.asarray(collinear, bool)
-    gen = np.flatnonzero(~col)
+    owner, xa, xb, xc = tri_corr if tri_corr is not None else (np.zeros(0, int),) + (np.zeros((0, 3)),) * 3
+    enough = np.bincount(owner, minlength=m) >= min_matches
+    gen = np.flatnonzero(~col & ~enough)
     if len(gen):
         P[gen], _ = cameras_general(M[gen])
-    idx = np.flatnonzero(col)
+    idx = np.flatnonzero(enough)
     if len(idx):
-        if tri_corr is None:
-            raise ValueError("collinear triplets need 3-view correspondences")
-        owner, xa, xb, xc = tri_corr
         remap = -np.ones(m, int)
         remap[idx] = np.arange(len(idx))
         keep = remap[owner] >= 0
+        o = remap[owner[keep]]
         Pa, Pb, Mc, ec = cameras_collinear_canonical(M[idx])
-        enough = np.bincount(remap[owner[keep]], minlength=len(idx)) >= 6
-        a = solve_third_camera(Pa, Pb, Mc, collinear_basis(ec), remap[owner[keep]], xa[keep], xb[keep], xc[keep], len(idx))
+        B = collinear_basis(ec)
+        a = np.zeros((len(idx), 4))
+        c = col[idx]
+        if np.any(c):
+            ci = np.flatnonzero(c)
+            r2 = -np.ones(len(idx), int)
+            r2[ci] = np.arange(len(ci))
+            k2 = r2[o] >= 0
+            a[ci] = solve_third_camera(Pa[ci], Pb[ci], Mc[ci], B[ci], r2[o[k2]], xa[keep][k2], xb[keep][k2], xc[keep][k2], len(ci))
+        if np.any(~c):
+            gi = np.flatnonzero(~c)
+            a[gi] = a_from_fundamental(Pa[gi], Mc[gi], ec[gi], np.swapaxes(M[idx[gi], 0:3, 6:9], 1, 2))
+            r2 = -np.ones(len(idx), int)
+            r2[gi] = np.arange(len(gi))
+            k2 = r2[o] >= 0
+            a[gi] = refine_third_camera(Pa[gi], Pb[gi], Mc[gi], B[gi], a[gi], r2[o[k2]], xa[keep][k2], xb[keep][k2], xc[keep][k2])
         Pc = Mc + ec[:, :, None] * a[:, None, :]
-        Pk = np.stack([Pa, Pb, Pc], axis=1)
-        Pk[~enough] = np.nan
-        P[idx] = Pk
+        P[idx] = np.stack([Pa, Pb, Pc], axis=1)
     ok = np.all(np.isfinite(P), axis=(1, 2, 3))
     quality = np.full(m, np.inf)
     if np.any(ok):

@@ -1,0 +1,78 @@
+"""Which observations and points a model keeps: the usual SfM hygiene around BA.
+
+A point is kept when it is in front of its cameras (metric models), seen
+under a large enough triangulation angle, and each of its observations
+reprojects within a threshold; observations that fail are dropped and the
+point is triangulated again from the rest. The mean reprojection error of a
+model is only meaningful after this: a handful of points behind a camera
+or at infinity can otherwise make it thousands of pixels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..model import Model
+from ..recovery.triangulate import depths, to_euclidean, triangulate
+
+
+def observation_errors(model: Model, X: np.ndarray) -> np.ndarray:
+    t = model.tracks
+    Xh = np.c_[X, np.ones(len(X))]
+    x = np.einsum("kij,kj->ki", model.P[t.image], Xh[t.track])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = np.linalg.norm(x[:, :2] / x[:, 2:] - t.xy, axis=1)
+    return np.where(np.isfinite(e), e, np.inf)
+
+
+def triangulation_angles(model: Model, X: np.ndarray) -> np.ndarray:
+    """Per track, the largest angle (degrees) between the rays of two of its views (metric models)."""
+    t = model.tracks
+    rays = X[t.track] - model.C[t.image]
+    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-300)
+    # the angle to the track's mean ray, doubled, bounds the widest pair from below
+    mean = np.zeros((t.n_tracks, 3))
+    np.add.at(mean, t.track, rays)
+    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-300)
+    ang = np.degrees(np.arccos(np.clip(np.sum(rays * mean[t.track], axis=1), -1.0, 1.0)))
+    out = np.zeros(t.n_tracks)
+    np.maximum.at(out, t.track, ang)
+    return 2.0 * out
+
+
+def clean(model: Model, max_error_px: float = 4.0, min_angle_deg: float = 0.5, rounds: int = 2) -> Model:
+    """A copy of `model` without bad observations and points (see the module docstring)."""
+    m = model
+    for _ in range(rounds):
+        if m.tracks.n_tracks == 0:
+            break
+        X = m.points
+        err = observation_errors(m, X)
+        ok = err <= max_error_px
+        if m.metric:
+            Xh = np.c_[X, np.ones(len(X))]
+            ok &= depths(m.P, Xh, m.tracks.image, m.tracks.track) > 0
+        t = m.tracks
+        keep_obs = ok
+        t2 = type(t)(t.track[keep_obs], t.image[keep_obs], t.keypoint[keep_obs], t.xy[keep_obs], t.n_tracks)
+        long_enough = t2.lengths >= 2
+        colors = m.colors
+        t2 = t2.select(long_enough)
+        if colors is not None:
+            colors = colors[long_enough]
+        Xh, _ = triangulate(m.P, t2, m.registered)
+        X2 = to_euclidean(Xh)
+        good = np.all(np.isfinite(X2), axis=1)
+        m = Model(m.names, m.sizes, m.registered, m.P, X2, t2, K=m.K, R=m.R, C=m.C, colors=colors,
+                  metric=m.metric, info=m.info)
+        if m.metric:
+            good &= triangulation_angles(m, X2) >= min_angle_deg
+        m = _keep_points(m, good)
+        if np.all(ok):
+            break
+    return m
+
+
+def _keep_points(m: Model, good: np.ndarray) -> Model:
+    return Model(m.names, m.sizes, m.registered, m.P, m.points[good], m.tracks.select(good), K=m.K, R=m.R, C=m.C,
+                 colors=None if m.colors is None else m.colors[good], metric=m.metric, info=m.info)
