@@ -137,10 +137,21 @@ def triangles(pairs: np.ndarray, n: int) -> np.ndarray:
     return np.stack([i[ok], j[ok], k[ok]], axis=1)
 
 
+def _masked(adj, mask: np.ndarray):
+    """The adjacency restricted to the triplets in `mask` (others keep no edge).
+
+    Zeroed entries are dropped: scipy's graph routines count a stored zero as an edge.
+    """
+    m = adj.multiply(mask[:, None]).multiply(mask[None, :]).tocsr()
+    m.eliminate_zeros()
+    return m
+
+
 def _triplet_graph(triplets: np.ndarray, n: int):
+    """Symmetric adjacency of the triplet graph (triplets sharing a pair), as CSR."""
     m = len(triplets)
     u, v = triplet_adjacency(triplets, n)
-    return coo_matrix((np.ones(len(u)), (u, v)), shape=(m, m)).tocsr()
+    return coo_matrix((np.ones(2 * len(u)), (np.r_[u, v], np.r_[v, u])), shape=(m, m)).tocsr()
 
 
 # ---------------------------------------------------------------------------
@@ -197,9 +208,9 @@ def _connect(kept: np.ndarray, allowed: np.ndarray, adj, triplets: np.ndarray, n
     """
     kept = kept.copy()
     allowed = allowed | kept
-    sub = adj.multiply(allowed[:, None]).multiply(allowed[None, :]).tocsr()
+    sub = _masked(adj, allowed)
     while kept.any():
-        k_adj = adj.multiply(kept[:, None]).multiply(kept[None, :]).tocsr()
+        k_adj = _masked(adj, kept)
         _, lab = connected_components(k_adj, directed=False)
         main = np.bincount(lab[kept]).argmax()
         in_main = kept & (lab == main)
@@ -223,25 +234,33 @@ def _connect(kept: np.ndarray, allowed: np.ndarray, adj, triplets: np.ndarray, n
 
 
 def _prune(kept: np.ndarray, order: np.ndarray, triplets: np.ndarray, n: int, adj) -> np.ndarray:
-    """Drop the triplets in `order` (worst first) whose removal keeps coverage and connectivity."""
+    """Drop the triplets in `order` (worst first) whose removal keeps coverage and connectivity.
+
+    Passes repeat until nothing more can go: a triplet that joins another one
+    to the cover becomes removable once that other one is removed.
+    """
     kept = kept.copy()
     cover_count = np.bincount(triplets[kept].ravel(), minlength=n)
     adj = adj.tocsr()
-    for v in order:
-        if not kept[v]:
-            continue
-        cams = triplets[v]
-        if np.any(cover_count[cams] <= 1):
-            continue
-        nb = adj.indices[adj.indptr[v]:adj.indptr[v + 1]]
-        nb = nb[kept[nb]]
-        if len(nb) == 0:
-            continue
-        kept[v] = False
-        if not _still_connected(kept, nb, adj):
-            kept[v] = True
-            continue
-        cover_count[cams] -= 1
+    changed = True
+    while changed:
+        changed = False
+        for v in order:
+            if not kept[v]:
+                continue
+            cams = triplets[v]
+            if np.any(cover_count[cams] <= 1):
+                continue
+            nb = adj.indices[adj.indptr[v]:adj.indptr[v + 1]]
+            nb = nb[kept[nb]]
+            if len(nb) == 0:
+                continue
+            kept[v] = False
+            if not _still_connected(kept, nb, adj):
+                kept[v] = True
+                continue
+            cover_count[cams] -= 1
+            changed = True
     return kept
 
 
@@ -252,7 +271,7 @@ def _still_connected(kept: np.ndarray, nb: np.ndarray, adj) -> bool:
     sub = adj[nb][:, nb]
     if connected_components(sub, directed=False)[0] == 1:  # fast local check
         return True
-    k_adj = adj.multiply(kept[:, None]).multiply(kept[None, :]).tocsr()
+    k_adj = _masked(adj, kept)
     _, lab = connected_components(k_adj, directed=False)
     return len(np.unique(lab[nb])) == 1
 
@@ -318,7 +337,7 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
             reason[v] = "kept: candidate (triangle of the spanning-tree union)"
     kept = _connect(kept, allowed, adj, allt, n, reason)
     if method in ("gpsfm", "gesfm") and kept.any():
-        k_adj = adj.multiply(kept[:, None]).multiply(kept[None, :]).tocsr()
+        k_adj = _masked(adj, kept)
         _, lab = connected_components(k_adj, directed=False)
         main = np.bincount(lab[kept]).argmax()
         for v in np.flatnonzero(kept & (lab != main)):

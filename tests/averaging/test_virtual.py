@@ -1,0 +1,60 @@
+"""Virtual cameras: their tensors are those of a real camera at the 3D point (paper eq. 6-7)."""
+
+import numpy as np
+import pytest
+
+from core.averaging.nview import PairBlocks, satisfies_general_position
+from core.geometry import fundamental_from_cameras, projection_from_pose, skew
+from core.graph.cover import build_cover
+from core.graph.tracks import build_tracks
+from core.solver import add_virtual_cameras, measured_blocks, normalisers
+from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
+
+
+def _scene(calibrated):
+    s = make_scene(SceneOptions(layout="line", n_cameras=5, n_points=500))
+    g = measure(s, MeasureOptions(exact=True, calibrated=calibrated))
+    t = build_tracks(g)
+    c = build_cover(g, "vc")
+    v = add_virtual_cameras(g, t, c, calibrated)
+    return s, g, t, c, v
+
+
+@pytest.mark.parametrize("calibrated", [True, False])
+def test_augmented_triplets_are_rank_6_noise_free(calibrated):
+    s, g, t, c, v = _scene(calibrated)
+    assert v is not None and v.n == int((c.kept & c.collinear).sum())
+    N = normalisers(g, calibrated)
+    real = measured_blocks(g, N, calibrated)
+    B = PairBlocks(g.n_images + v.n, np.concatenate([real.pairs, v.pairs]), np.concatenate([real.blocks, v.blocks]))
+    for M in B.triplet_matrices(v.triplets()):
+        assert satisfies_general_position(M / np.abs(M).max(), rel_tol=1e-8)
+    # the collinear triplets themselves are only rank 4: that is why they need the virtual camera
+    for M in B.triplet_matrices(v.triplet):
+        w = np.sort(np.abs(np.linalg.eigvalsh(M)))[::-1]
+        assert w[4] < 1e-10 * w[0]
+
+
+def test_calibrated_virtual_tensor_is_the_essential_matrix_of_a_camera_at_the_point():
+    s, g, t, c, v = _scene(True)
+    pts = np.array([np.flatnonzero(s.visible[i])[k] for i, k in zip(t.image, t.keypoint)])
+    for q in range(v.n):
+        X = s.points[pts[v.obs[q, 0]]]
+        assert len(set(pts[v.obs[q]].tolist())) == 1  # one 3D point seen in the three images
+        b = v.triplet[q, 1]
+        for k, i in enumerate(v.triplet[q]):
+            E_true = s.R[i] @ skew(s.C[i] - X) @ s.R[b].T  # camera at X with the middle camera's orientation
+            E = v.blocks[k * v.n + q]
+            cos = abs(np.sum(E * E_true)) / np.linalg.norm(E) / np.linalg.norm(E_true)
+            assert cos > 1 - 1e-10
+
+
+def test_virtual_point_is_off_the_line_of_centres():
+    s, g, t, c, v = _scene(True)
+    pts = np.array([np.flatnonzero(s.visible[i])[k] for i, k in zip(t.image, t.keypoint)])
+    X = s.points[pts[v.obs[:, 0]]]
+    a, b = s.C[v.triplet[:, 0]], s.C[v.triplet[:, 2]]
+    d = (b - a) / np.linalg.norm(b - a, axis=1, keepdims=True)
+    off = np.linalg.norm(np.cross(X - a, d), axis=1)
+    along = np.linalg.norm(X - a, axis=1)
+    assert np.all(off / along > 0.05)  # at least ~3 degrees off the line, seen from a
