@@ -169,8 +169,9 @@ def triangulate_views(P: np.ndarray, x: np.ndarray) -> np.ndarray:
     xd = x[..., :2] / x[..., 2:3]
     A = np.concatenate([xd[..., 0:1] * P[..., 2, :] - P[..., 0, :], xd[..., 1:2] * P[..., 2, :] - P[..., 1, :]], axis=1)
     A /= np.maximum(np.linalg.norm(A, axis=2, keepdims=True), 1e-300)
-    M = np.einsum("kri,krj->kij", A[..., :3], A[..., :3])
-    b = -np.einsum("kri,kr->ki", A[..., :3], A[..., 3])
+    A3 = A[..., :3]
+    M = np.swapaxes(A3, 1, 2) @ A3
+    b = -(np.swapaxes(A3, 1, 2) @ A[..., 3:])[..., 0]
     X = _solve3(M, b)
     return np.concatenate([X, np.ones((len(X), 1))], axis=1)
 
@@ -183,21 +184,23 @@ def _solve3(M: np.ndarray, b: np.ndarray) -> np.ndarray:
     A22, A23, A33 = a * f - c * c, b_ * c - a * e, a * d - b_ * b_
     det = a * A11 + b_ * A12 + c * A13
     det = np.where(np.abs(det) < 1e-300, 1e-300, det)
-    adj = np.stack([np.stack([A11, A12, A13], -1), np.stack([A12, A22, A23], -1), np.stack([A13, A23, A33], -1)], -2)
-    return np.einsum("kij,kj->ki", adj, b) / det[:, None]
+    x0 = A11 * b[:, 0] + A12 * b[:, 1] + A13 * b[:, 2]
+    x1 = A12 * b[:, 0] + A22 * b[:, 1] + A23 * b[:, 2]
+    x2 = A13 * b[:, 0] + A23 * b[:, 1] + A33 * b[:, 2]
+    return np.stack([x0, x1, x2], axis=1) / det[:, None]
 
 
 def _three_view_residuals(Pa, Pb, Pc, owner, xs):
     """(k, 6) reprojection residuals (normalised units) of each match, triangulated in all three views."""
     P = np.stack([Pa[owner], Pb[owner], Pc[owner]], axis=1)  # (k, 3, 3, 4)
     X = triangulate_views(P, xs)
-    y = np.einsum("kvij,kj->kvi", P, X)
+    y = (P @ X[:, None, :, None])[..., 0]
     w = np.where(np.abs(y[..., 2:3]) < 1e-12, 1e-12, y[..., 2:3])
     r = y[..., :2] / w - xs[..., :2] / xs[..., 2:3]
     return r.reshape(len(owner), 6)
 
 
-def refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc, iterations: int = 8):
+def refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc, iterations: int = 8, max_matches: int = 64):
     """Polish theta by Levenberg-Marquardt on the geometric 3-view reprojection error.
 
     The linear estimate minimises an algebraic error with X triangulated
@@ -206,11 +209,17 @@ def refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc, iterations: int
     scale loss of a few percent per triplet that compounds along a sequence.
     Triangulating each match in all three views and minimising its
     reprojection error (Cauchy loss) removes that bias. Per triplet: steps
-    that do not lower its cost are rejected and damped.
+    that do not lower its cost are rejected and damped. At most
+    `max_matches` matches per triplet take part: a handful of parameters
+    needs no more, and the cost stays linear in the number of triplets.
     """
     m, L = theta.shape
     if len(owner) == 0:
         return theta
+    first = np.searchsorted(owner, owner, side="left") if np.all(np.diff(owner) >= 0) else None
+    if first is not None:
+        sel = (np.arange(len(owner)) - first) < max_matches
+        owner, xa, xb, xc = owner[sel], xa[sel], xb[sel], xc[sel]
     xs = np.stack([xa, xb, xc], axis=1)
 
     def residuals(th):
@@ -251,11 +260,14 @@ def refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc, iterations: int
         r_new = residuals(cand)
         c_new = cost(r_new)
         better = c_new < c
+        gain = np.max(np.where(better, c - c_new, 0.0) / np.maximum(c, 1e-300)) if m else 0.0
         theta = np.where(better[:, None], cand, theta)
         keep = better[owner]
         r = np.where(keep[:, None], r_new, r)
         c = np.where(better, c_new, c)
         mu = np.where(better, mu * 0.3, mu * 10.0)
+        if gain < 1e-12:
+            break
     return theta
 
 

@@ -34,11 +34,13 @@ Steps, and why:
    constraints alone: pure translation fits every focal exactly. When tracks
    are given and the cameras rotate less than `critical_rotation_deg`, the
    focal length is chosen instead by the Euclidean reprojection error: for
-   each f, the upgrade with f fixed is refined by a Euclidean bundle
-   adjustment (poses and points, K = diag(f, f, 1) with the principal point
-   at the image centre), and f minimises the resulting cost (a profile
-   likelihood: grid, then Brent). The small rotation and the principal point
-   prior are then what pin the focal length.
+   each f of a log grid, the upgrade with f fixed is refined by a Euclidean
+   bundle adjustment (poses, points and the principal point under a prior
+   around the image centre, K = [[f, 0, cx], [0, f, cy], [0, 0, 1]]) on a
+   subset of the tracks; the best grid point then starts one joint
+   adjustment with f free on all tracks (the minimum of the profile of f).
+   The small rotation and the principal point prior are what pin the focal
+   length; how well depends on the rotation, which the tests measure.
 
 The Euclidean adjustment reuses the Levenberg-Marquardt / Schur solver of
 `core.refine.projective` with a 6-parameter pose per camera.
@@ -76,8 +78,12 @@ class SelfCalibOptions:
         the motion is near-critical), "always" or "never".
     critical_rotation_deg: below this largest rotation between the reference
         camera and any other, the motion counts as near-critical.
-    focal_range: the focal search interval, in units of max(width, height).
+    focal_range, focal_grid: the focal search grid (log-spaced), in units of
+        max(width, height).
     huber_px: Huber threshold of the Euclidean adjustments.
+    ba_iterations: iteration cap of each grid adjustment.
+    search_tracks: tracks (a fixed random subset) used on the grid; the final
+        joint adjustment uses all of them.
     principal_point_sigma: in the focal search, the principal point is refined
         with a Gaussian prior of this std (in units of max(w, h)) around the
         image centre; 0 fixes it at the centre, None leaves it free. Measured
@@ -112,11 +118,15 @@ class MetricUpgrade:
        is their least-squares fit (info["H_fit"] gives its relative error).
     K: (n, 3, 3) pixel intrinsics (NaN for unregistered cameras). From the
        algebraic upgrade they carry the small skew and offsets that the data
-       imply; after the focal search they are exactly diag(f, f, 1) with the
-       principal point at the image centre.
+       imply; after the focal search they have zero skew, square pixels and
+       the shared focal length and principal point of the adjustment.
     R: (n, 3, 3) camera from world; C: (n, 3) centres; points: (N, 3), NaN at
        infinity or when X was not given.
     focal: (n,) the focal length in pixels (the constrained estimate).
+    K_pinhole: (n, 3, 3) the constrained intrinsics for a pinhole model (COLMAP
+       PINHOLE / SIMPLE_PINHOLE): zero skew, square pixels, `focal`, and the
+       principal point of the focal search or else the image centre. Use
+       these, with R and C, to start a Euclidean bundle adjustment.
     The frame: the reference camera at the origin with R = I, and unit median
     distance from it to the other cameras.
     """
@@ -128,6 +138,7 @@ class MetricUpgrade:
     points: np.ndarray
     focal: np.ndarray
     registered: np.ndarray
+    K_pinhole: np.ndarray | None = None
     info: dict = field(default_factory=dict)
 
 
@@ -545,21 +556,29 @@ def metric_upgrade(P: np.ndarray, sizes: np.ndarray, X: np.ndarray | None = None
     search = options.focal_search
     if search not in ("auto", "always", "never"):
         raise ValueError(f"focal_search must be auto, always or never, not {search!r}")
-    want = search == "always" or (search == "auto" and max_rot < options.critical_rotation_deg)
-    if want and tracks is not None and Xh is not None and shared:
-        res = _focal_search(frame, P, reg_idx, sizes, Xh, tracks, reg, p, f, options, progress, cancel)
-        if res is not None:
-            H, K, R, C, Xm, f_best, info_s = res
-            info.update(info_s)
-            focal = f_best * smax
-    elif want and not shared:
-        info["focal_search_skipped"] = "per-image focal lengths"
+    near_critical = max_rot < options.critical_rotation_deg
+    info["near_critical"] = near_critical
+    if search != "never" and tracks is not None and Xh is not None:
+        if shared:
+            grid = search == "always" or near_critical
+            res = _focal_search(frame, P, reg_idx, sizes, Xh, tracks, reg, p, f, options, progress, cancel, grid)
+            if res is not None:
+                H, K, R, C, Xm, f_best, info_s = res
+                info.update(info_s)
+                focal = f_best * smax
+        else:
+            info["focal_search_skipped"] = "per-image focal lengths"
 
     n = len(P)
     Kf, Rf, Cf = np.full((n, 3, 3), np.nan), np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
     Kf[reg_idx], Rf[reg_idx], Cf[reg_idx] = K, R, C
     foc = np.full(n, np.nan)
     foc[reg_idx] = focal
+    Kp = np.full((n, 3, 3), np.nan)
+    Kp[reg_idx] = 0.0
+    Kp[reg_idx, 0, 0] = Kp[reg_idx, 1, 1] = focal
+    Kp[reg_idx, :2, 2] = K[:, :2, 2] if info["refined"] else 0.5 * sizes[reg_idx]
+    Kp[reg_idx, 2, 2] = 1.0
     if Xm is None:
         pts = np.full((0 if X is None else len(X), 3), np.nan)
     else:
@@ -567,10 +586,11 @@ def metric_upgrade(P: np.ndarray, sizes: np.ndarray, X: np.ndarray | None = None
         with np.errstate(divide="ignore", invalid="ignore"):
             pts = Xm[:, :3] / w
         pts[~(np.abs(w[:, 0]) > 1e-12 * np.linalg.norm(Xm, axis=1))] = np.nan
-    return MetricUpgrade(H=H, K=Kf, R=Rf, C=Cf, points=pts, focal=foc, registered=reg, info=info)
+    return MetricUpgrade(H=H, K=Kf, R=Rf, C=Cf, points=pts, focal=foc, registered=reg, K_pinhole=Kp, info=info)
 
 
-def _focal_search(frame, P, reg_idx, sizes, Xh, tracks, reg, p_alg, f_alg, o: SelfCalibOptions, progress, cancel):
+def _focal_search(frame, P, reg_idx, sizes, Xh, tracks, reg, p_alg, f_alg, o: SelfCalibOptions, progress, cancel,
+                  grid_search: bool = True):
     """Choose the shared focal length by the Euclidean reprojection error.
 
     Grid: for each f of a log grid over `focal_range`, the algebraic upgrade
@@ -581,6 +601,8 @@ def _focal_search(frame, P, reg_idx, sizes, Xh, tracks, reg, p_alg, f_alg, o: Se
     adjustment with f free on all tracks, from the best grid point: its
     Gauss-Newton steps go straight down the nearly quadratic valley of f,
     which is the profile's minimum without more profile evaluations.
+    Without grid_search (general motion, where the constraints already fix f)
+    the joint adjustment starts from the algebraic upgrade.
     """
     n_reg = len(reg_idx)
     reg_pos = -np.ones(len(P), dtype=int)
@@ -637,6 +659,12 @@ def _focal_search(frame, P, reg_idx, sizes, Xh, tracks, reg, p_alg, f_alg, o: Se
         memo[key] = (cost, (H, Rb, Cb, Xb, f, p, th))
         return cost
 
+    std_rel, b, grid, costs = np.nan, -1, np.zeros(0), np.zeros(0)
+    if not grid_search:
+        _H, _K, Rg, Cg, _Xm, _frac, _ok = _upgrade_from(frame, P, p_alg, f_alg, reg_idx, Xh, (cam, trk))
+        f_grid, th = f_alg, np.array([f_alg, 0.0, 0.0])
+        return _joint(frame, P, reg_idx, sizes, Xh, cam, pt, xy, pts, Rg, Cg, th, free, prior, o,
+                      {"refined": True, "focal_grid_search": False})
     lo, hi = np.log(o.focal_range[0]), np.log(o.focal_range[1])
     grid = np.linspace(lo, hi, o.focal_grid)
     costs = []
@@ -645,8 +673,29 @@ def _focal_search(frame, P, reg_idx, sizes, Xh, tracks, reg, p_alg, f_alg, o: Se
         if progress is not None:
             progress(0.3 + 0.5 * (k + 1) / len(grid), f"focal search: {np.exp(g) * smax[0]:.0f} px")
     costs = np.array(costs)
-    _c, (_H, Rg, Cg, _Xg, f_grid, _p, th) = memo[round(float(grid[int(np.argmin(costs))]), 9)]
-    # all points against the grid's best poses, then the joint adjustment with f free
+    b = int(np.argmin(costs))
+    _c, (_H, Rg, Cg, _Xg, f_grid, _p, th) = memo[round(float(grid[b]), 9)]
+    # how well the images fix f: the profile's curvature in log f around its
+    # minimum, against the noise level (cost / observations), scaled from the
+    # grid's subset to all tracks. Approximate: a coarse grid, one parabola.
+    std_rel = np.inf
+    if 0 < b < len(grid) - 1:
+        h = grid[1] - grid[0]
+        curv = (costs[b - 1] - 2 * costs[b] + costs[b + 1]) / (2 * h * h)
+        sigma2 = costs[b] / max(len(cam_s), 1)
+        if curv > 0:
+            std_rel = float(np.sqrt(sigma2 / (2 * curv)) * np.sqrt(len(cam_s) / len(cam)))
+    info = {"refined": True, "focal_grid_search": True,
+            "focal_profile": [(float(np.exp(g) * smax[0]), float(c)) for g, c in zip(grid, costs)],
+            "focal_grid_px": float(f_grid * smax[0]), "search_tracks": int(len(sub)),
+            "focal_std_rel": std_rel, "focal_at_bound": bool(b in (0, len(grid) - 1))}
+    return _joint(frame, P, reg_idx, sizes, Xh, cam, pt, xy, pts, Rg, Cg, th, free, prior, o, info)
+
+
+def _joint(frame, P, reg_idx, sizes, Xh, cam, pt, xy, pts, Rg, Cg, th, free, prior, o, info):
+    """All points against the poses (Rg, Cg), then one Euclidean adjustment of
+    poses, points, f and the principal point (under its prior)."""
+    smax = sizes[reg_idx].max(axis=1)
     probe_all = _EuclideanModel(sizes[reg_idx], cam, pt, xy)
     K = probe_all.K(th)
     Pm = K @ np.concatenate([Rg, -(Rg @ Cg[:, :, None])], axis=2)
@@ -665,10 +714,9 @@ def _focal_search(frame, P, reg_idx, sizes, Xh, tracks, reg, p_alg, f_alg, o: Se
     # H: least-squares fit of P_i H ~ K_i R_i [I | -C_i]
     Pm = K @ np.concatenate([Rb, -(Rb @ Cb[:, :, None])], axis=2)
     H, fit = _fit_h(P[reg_idx], Pm)
-    info = {"refined": True, "focal_profile": [(float(np.exp(g) * smax[0]), float(c)) for g, c in zip(grid, costs)],
-            "focal_grid_px": float(f_grid * smax[0]), "euclidean_cost": float(cost), "H_fit": fit,
-            "focal_px": float(f * smax[0]), "search_tracks": int(len(sub)), "joint_iterations": rep.iterations,
-            "principal_point_offset_px": (float(th[1] * smax[0]), float(th[2] * smax[0]))}
+    info = dict(info, euclidean_cost=float(cost), H_fit=fit, focal_px=float(f * smax[0]),
+                joint_iterations=rep.iterations,
+                principal_point_offset_px=(float(th[1] * smax[0]), float(th[2] * smax[0])))
     return H, K, Rb, Cb, Xm, f, info
 
 
