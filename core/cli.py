@@ -2,7 +2,8 @@
 
 User errors (bad input, nothing to reconstruct, Ctrl-C) end in one line on
 stderr and a non-zero exit code, never in a traceback:
-2 bad input, 3 nothing to reconstruct, 130 cancelled.
+2 bad input, 3 nothing to reconstruct, 4 internal error (the traceback goes
+to a log file), 130 cancelled.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from pathlib import Path
 
 from .errors import Cancelled, InputError, LineaError, ReconstructionError
 
-EXIT_INPUT, EXIT_RECONSTRUCTION, EXIT_CANCELLED = 2, 3, 130
+EXIT_INPUT, EXIT_RECONSTRUCTION, EXIT_INTERNAL, EXIT_CANCELLED = 2, 3, 4, 130
 
 
 class StageProgress:
@@ -155,6 +156,13 @@ def main(argv: list[str] | None = None) -> int:
     except LineaError as e:
         print(f"linea: error: {e}", file=sys.stderr)
         return EXIT_INPUT
+    except Exception as e:  # a bug, not a user error: one line here, the details in a log file
+        log_file = Path(tempfile.gettempdir()) / "linea-crash.log"
+        import traceback
+
+        log_file.write_text(traceback.format_exc())
+        print(f"linea: internal error: {type(e).__name__}: {e} (details in {log_file}; please report it)", file=sys.stderr)
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

@@ -105,9 +105,10 @@ def _bfs_tree(triplets: np.ndarray, quality: np.ndarray, n: int):
     uu, vv = uu[up], vv[up]
     order = np.lexsort((quality[uu], vv))
     uu, vv = uu[order], vv[order]
-    first = np.r_[True, vv[1:] != vv[:-1]]
     parent = np.arange(m)
-    parent[vv[first]] = uu[first]
+    if len(vv):
+        first = np.r_[True, vv[1:] != vv[:-1]]
+        parent[vv[first]] = uu[first]
     return parent, depth, labels
 
 

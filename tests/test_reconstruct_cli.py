@@ -1,0 +1,165 @@
+"""`linea reconstruct` end to end on real data, and its answers to bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.cli import main
+from core.evaluate import pose_errors
+from tests.conftest import data_path
+
+KITTI = "kitti06_frames000-050"
+
+
+def kitti_frames(tmp: Path, frames=range(10)) -> Path:
+    src = data_path(KITTI)
+    folder = tmp / "frames"
+    folder.mkdir()
+    for i in frames:
+        shutil.copy(src / "image_l" / f"{i:06d}.png", folder)
+    return folder
+
+
+def kitti_truth(names):
+    poses = np.loadtxt(data_path(KITTI, "poses.txt")).reshape(-1, 3, 4)
+    idx = [int(Path(n).stem) for n in names]
+    return np.swapaxes(poses[idx, :, :3], 1, 2), poses[idx, :, 3]
+
+
+def run(*args) -> int:
+    return main([str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def kitti_runs(tmp_path_factory):
+    """VC and R4 on KITTI 06 frames 0-9, calibrated; R4 reuses VC's feature cache."""
+    tmp = tmp_path_factory.mktemp("kitti")
+    frames = kitti_frames(tmp)
+    calib = data_path(KITTI, "calib.txt")
+    out = {}
+    assert run("reconstruct", frames, "--out", tmp / "vc", "--method", "vc", "--calibration", calib, "-q") == 0
+    shutil.copytree(tmp / "vc", tmp / "r4")
+    assert run("reconstruct", frames, "--out", tmp / "r4", "--method", "r4", "--calibration", calib, "-q", "--overwrite") == 0
+    for m in ("vc", "r4"):
+        out[m] = tmp / m
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["vc", "r4"])
+def test_kitti_calibrated_registers_all_and_is_accurate(kitti_runs, method):
+    out = kitti_runs[method]
+    report = json.loads((out / "report.json").read_text())
+    cams = json.loads((out / "cameras.json").read_text())
+    assert report["method"] == method and report["calibrated"] is True
+    assert report["n_images"] == report["n_registered"] == len(cams) == 10
+    for key in ("features", "matching", "cover", "averaging", "recovery", "bundle_adjustment", "total"):
+        assert report["timings_s"][key] >= 0
+    Rg, Cg = kitti_truth([c["name"] for c in cams])
+    R = np.array([c["R"] for c in cams])
+    after = pose_errors(R, np.array([c["center"] for c in cams]), np.ones(10, bool), Rg, Cg)
+    before = pose_errors(R, np.array([c["center_before_ba"] for c in cams]), np.ones(10, bool), Rg, Cg)
+    assert after.mean_position < 0.05  # measured 0.021 m for both (KITTI's own poses are good to ~0.3 deg)
+    assert before.mean_position < 0.1  # measured 0.031 (vc) and 0.030 (r4)
+    assert report["mean_reprojection_error_px"] < 0.5  # measured 0.21 px
+    # the exports open in the tools users take them to
+    import pycolmap
+    import pyvista
+
+    rec = pycolmap.Reconstruction(str(out / "sparse"))
+    assert rec.num_reg_images() == 10 and rec.num_points3D() > 1000
+    cloud = pyvista.read(str(out / "points.ply"))
+    assert cloud.n_points == rec.num_points3D()
+    assert "RGB" in cloud.array_names or "red" in cloud.array_names
+
+
+@pytest.mark.slow
+def test_second_run_reuses_the_cached_features(kitti_runs):
+    r4 = json.loads((kitti_runs["r4"] / "report.json").read_text())
+    vc = json.loads((kitti_runs["vc"] / "report.json").read_text())
+    assert r4["timings_s"]["features"] + r4["timings_s"]["matching"] < 0.25 * (vc["timings_s"]["features"] + vc["timings_s"]["matching"])
+    assert (kitti_runs["r4"] / "database.db").exists()
+
+
+# ---------------------------------------------------------------------------
+# bad input: one clear line, a non-zero exit, no traceback, no output folder
+
+
+def cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "core.cli", *map(str, args)], capture_output=True, text=True, cwd=cwd)
+
+
+def assert_clean_failure(proc, out: Path, code: int, words: str):
+    assert proc.returncode == code, proc.stderr
+    assert "Traceback" not in proc.stderr
+    last = [l for l in proc.stderr.strip().splitlines() if l.startswith("linea:")]
+    assert last and words in last[-1].lower(), proc.stderr
+    assert not out.exists()
+    assert not list(out.parent.glob(f".{out.name}*")) and not list(out.parent.glob(".linea-*"))
+
+
+def test_empty_folder(tmp_path):
+    (tmp_path / "empty").mkdir()
+    assert_clean_failure(cli("reconstruct", tmp_path / "empty", "--out", tmp_path / "o"), tmp_path / "o", 2, "no readable")
+
+
+def test_fewer_than_three_images(tmp_path):
+    folder = kitti_frames(tmp_path, range(2))
+    assert_clean_failure(cli("reconstruct", folder, "--out", tmp_path / "o"), tmp_path / "o", 2, "at least 3")
+
+
+def test_corrupt_images_are_skipped_with_a_warning_that_names_them(tmp_path):
+    folder = kitti_frames(tmp_path, range(3))
+    (folder / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    (folder / "empty.jpg").write_bytes(b"")
+    (folder / "notes.txt").write_text("hello")
+    p = cli("reconstruct", folder, "--out", tmp_path / "o", "--calibration", data_path(KITTI, "calib.txt"), "--no-ba", "-q")
+    assert "broken.png" in p.stderr and "empty.jpg" in p.stderr and "notes.txt" in p.stderr
+    assert p.returncode in (0, 3), p.stderr  # 3 frames may or may not be enough to reconstruct
+    assert "Traceback" not in p.stderr
+
+
+def test_malformed_calibration(tmp_path):
+    folder = kitti_frames(tmp_path, range(3))
+    bad = tmp_path / "K.txt"
+    bad.write_text("700 0 600\n0 seven 180\n0 0 1\n")
+    assert_clean_failure(cli("reconstruct", folder, "--out", tmp_path / "o", "--calibration", bad), tmp_path / "o", 2, "k.txt")
+
+
+def test_track_file_without_M(tmp_path):
+    from scipy.io import savemat
+
+    f = tmp_path / "bad.mat"
+    savemat(f, {"FN": np.zeros((9, 9))})
+    assert_clean_failure(cli("reconstruct", f, "--out", tmp_path / "o"), tmp_path / "o", 2, "m")
+
+
+def test_database_without_keypoints(tmp_path):
+    import pycolmap
+
+    db = tmp_path / "empty.db"
+    pycolmap.Database.open(str(db)).close()
+    assert_clean_failure(cli("reconstruct", db, "--out", tmp_path / "o"), tmp_path / "o", 2, "")
+
+
+def test_existing_output_is_not_overwritten(tmp_path):
+    folder = kitti_frames(tmp_path, range(3))
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    p = cli("reconstruct", folder, "--out", out)
+    assert p.returncode == 2 and "--overwrite" in p.stderr and "Traceback" not in p.stderr
+    assert (out / "keep.txt").read_text() == "mine"
+
+
+def test_unknown_input_type(tmp_path):
+    f = tmp_path / "model.obj"
+    f.write_text("v 0 0 0\n")
+    assert_clean_failure(cli("reconstruct", f, "--out", tmp_path / "o"), tmp_path / "o", 2, "not an image folder")
