@@ -132,6 +132,10 @@ def reconstruct(a) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # one BLAS thread: the batched small problems gain nothing from more, and a loaded
+    # machine made a 770 x 770 Cholesky 100x slower with the default thread pool
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     parser = argparse.ArgumentParser(prog="linea", description="Global structure from motion for collinear cameras.")
     sub = parser.add_subparsers(dest="command", required=True)
     _reconstruct_parser(sub)
@@ -140,6 +144,9 @@ def main(argv: list[str] | None = None) -> int:
     add_benchmark(sub)
     a = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 2  # Ceres and COLMAP print their progress otherwise
     try:
         if a.command == "reconstruct":
             return reconstruct(a)

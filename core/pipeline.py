@@ -96,7 +96,9 @@ class Result:
                           "converged": self.averaged.result.converged,
                           "triplets_averaged": int(len(self.averaged.triplets))},
             "models": [{"n_registered": m.n_registered, "n_points": int(len(m.points)),
-                        "mean_reprojection_error_px": m.mean_reprojection_error(), **_focal_info(m)}
+                        "mean_reprojection_error_px": m.mean_reprojection_error(),
+                        "projective_ba_error_px": m.info.get("projective_ba", {}).get("mean_error_px"),
+                        **_focal_info(m)}
                        for m in self.models],
             "unregistered": [g.names[i] for i in np.flatnonzero(~_registered(self.models, g.n_images))],
             "n_pairs": int(len(g.pairs)), "n_tracks": int(self.inputs.tracks.n_tracks),
@@ -309,33 +311,63 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
             m = bundle_adjust(m, refine_focal=refine_focal, cancel=cancel)
             m = bundle_adjust(clean(m, max_error_px=4.0), refine_focal=refine_focal, cancel=cancel)
             m = clean(m, max_error_px=4.0)
+        note = focal_warning(m)
+        if note:
+            notes.append(note)
+            log.warning(note)
         out.append(m)
     return out, notes
 
 
 def _upgrade(m: Model, options: PipelineOptions, cancel) -> Model:
-    """Projective BA (when enabled), then self-calibration to a Euclidean model."""
+    """Projective BA (when enabled), then self-calibration to a Euclidean model.
+
+    The metric cameras use the constrained pinhole intrinsics (zero skew,
+    square pixels) that the Euclidean BA and COLMAP's PINHOLE model keep.
+    When the motion leaves the focal length undetermined (forward motion
+    with little rotation is close to a critical motion), the model says so
+    in its info, and the report asks the user for a focal length.
+    """
+    from .geometry import projection_from_pose
+    from .recovery.triangulate import to_euclidean, triangulate
     from .refine.projective import ProjectiveBAOptions, projective_bundle_adjust
     from .refine.selfcalib import metric_upgrade
-    from .recovery.triangulate import to_euclidean, triangulate
 
-    P, X = m.P, m.points
+    P, X = m.P, np.c_[m.points, np.ones(len(m.points))]
+    projective_ba = {}
     if options.bundle_adjustment:
         r = projective_bundle_adjust(P, X, m.tracks, ProjectiveBAOptions(), cancel=cancel)
-        P, X = r.P, r.X
-    up = metric_upgrade(P, m.sizes, X)
-    from .geometry import projection_from_pose
-
+        P, X = r.P, r.X_h
+        projective_ba = {"mean_error_px": float(r.mean_error_after), "mean_error_inliers_px": float(r.mean_error_inliers),
+                         "mean_error_before_px": float(r.mean_error_before), "iterations": int(r.iterations)}
+    up = metric_upgrade(P, m.sizes, X, tracks=m.tracks, cancel=cancel)
+    reg = m.registered & up.registered
+    K = up.K_pinhole if up.K_pinhole is not None else up.K
     Pm = np.full_like(P, np.nan)
-    reg = m.registered
-    Pm[reg] = projection_from_pose(up.K[reg], up.R[reg], up.C[reg])
+    Pm[reg] = projection_from_pose(K[reg], up.R[reg], up.C[reg])
     Xh, _ = triangulate(Pm, m.tracks, reg)
     pts = to_euclidean(Xh)
     good = np.all(np.isfinite(pts), axis=1)
     t = m.tracks.select(good)
     colors = None if m.colors is None else m.colors[good]
-    info = dict(m.info, metric_upgrade={"focal_px": float(np.median(up.K[reg, 0, 0]))})
-    return Model(m.names, m.sizes, reg, Pm, pts[good], t, K=up.K, R=up.R, C=up.C, colors=colors, metric=True, info=info)
+    focal = {"focal_px": float(np.median(K[reg, 0, 0])),
+             "focal_std_rel": up.info.get("focal_std_rel"), "focal_at_bound": bool(up.info.get("focal_at_bound", False))}
+    info = dict(m.info, metric_upgrade=focal, projective_ba=projective_ba)
+    return Model(m.names, m.sizes, reg, Pm, pts[good], t, K=K, R=up.R, C=up.C, colors=colors, metric=True, info=info)
+
+
+def focal_warning(m: Model) -> str | None:
+    """A note for the user when self-calibration could not pin the focal length down."""
+    up = m.info.get("metric_upgrade")
+    if not up:
+        return None
+    std = up.get("focal_std_rel")
+    if up.get("focal_at_bound") or (std is not None and np.isfinite(std) and std > 0.1):
+        spread = "" if std is None or not np.isfinite(std) else f" (uncertain by about {100 * std:.0f} %)"
+        return (f"the focal length ({up['focal_px']:.0f} px) is poorly determined by these images{spread}: "
+                "the cameras barely rotate, which is close to a critical motion for self-calibration; "
+                "give --focal or --calibration for a metric result")
+    return None
 
 
 # ---------------------------------------------------------------------------

@@ -165,10 +165,15 @@ def average_tensors(graph: ViewGraph, cover: TripletCover, virtual: VirtualCamer
         triplets, collinear, recover = tri, np.ones(len(tri), bool), np.ones(len(tri), bool)
     else:
         setting = "gesfm" if calibrated else "gpsfm"
-        recover = ~col
-        triplets, collinear = tri, np.zeros(len(tri), bool)
-        if method == "vc" and not options.average_collinear_triplets:
-            triplets, recover, collinear = tri[~col], recover[~col], collinear[~col]
+        if method == "vc":
+            # collinear triplets are averaged with their virtual cameras and then recovered like
+            # R4's: the position along their line comes from all their 3-view matches, which is
+            # far steadier than the single match behind their virtual camera
+            triplets, collinear, recover = tri, col.copy(), np.ones(len(tri), bool)
+            if not options.average_collinear_triplets:
+                triplets, collinear, recover = tri[~col], col[~col], recover[~col]
+        else:
+            triplets, collinear, recover = tri, np.zeros(len(tri), bool), np.ones(len(tri), bool)
     n_total = graph.n_images
     blocks = real
     if method == "vc" and virtual is not None and virtual.n:

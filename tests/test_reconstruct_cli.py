@@ -163,3 +163,49 @@ def test_unknown_input_type(tmp_path):
     f = tmp_path / "model.obj"
     f.write_text("v 0 0 0\n")
     assert_clean_failure(cli("reconstruct", f, "--out", tmp_path / "o"), tmp_path / "o", 2, "not an image folder")
+
+
+def centres_from_P(P: np.ndarray) -> np.ndarray:
+    return np.stack([np.linalg.svd(p)[2][-1, :3] / np.linalg.svd(p)[2][-1, 3] for p in P])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("frames,focal_tol", [(range(10), 0.05), (range(0, 50, 5), 0.05)])
+def test_kitti_uncalibrated_self_calibrates(tmp_path, frames, focal_tol):
+    """Calibration withheld: every camera registered, focal within 5 % of KITTI's 707.09 px.
+
+    Frames 0-9 barely rotate (0.6 degrees in all), which is close to a critical
+    motion: there the focal length is only weakly determined (measured 678.5 px,
+    4.0 % off); every fifth frame (1.3 degrees) gives 726.5 px (2.7 %).
+    """
+    folder = kitti_frames(tmp_path, frames)
+    out = tmp_path / "unc"
+    assert run("reconstruct", folder, "--out", out, "--uncalibrated", "-q") == 0
+    report = json.loads((out / "report.json").read_text())
+    cams = json.loads((out / "cameras.json").read_text())
+    assert report["calibrated"] is False and report["n_registered"] == 10
+    f = report["models"][0]["focal_px_median"]
+    assert abs(f / 707.0912 - 1) < focal_tol
+    assert report["mean_reprojection_error_px"] < 0.5  # measured 0.20-0.21 px
+    Rg, Cg = kitti_truth([c["name"] for c in cams])
+    P = np.array([c["P"] for c in cams])
+    K = np.array([c["K"] for c in cams])
+    M = np.linalg.solve(K, P)
+    R = M[:, :, :3] / np.cbrt(np.linalg.det(M[:, :, :3]))[:, None, None]
+    e = pose_errors(R, centres_from_P(P), np.ones(10, bool), Rg, Cg)
+    path = np.linalg.norm(np.diff(Cg, axis=0), axis=1).sum()
+    assert e.mean_position < 0.015 * path  # measured 0.045 m of 10.7 m (0.42 %) and 0.36 m of 54 m (0.66 %)
+    import pycolmap
+
+    assert pycolmap.Reconstruction(str(out / "sparse")).num_reg_images() == 10
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,paper", [("House", 0.34), ("Corridor", 0.26)])
+def test_track_files_match_the_paper_within_10_percent(tmp_path, name, paper):
+    out = tmp_path / name
+    assert run("reconstruct", data_path("gpsfm_tracks", f"{name}.mat"), "--out", out, "--method", "vc", "-q") == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["n_registered"] == report["n_images"]
+    err = report["models"][0]["projective_ba_error_px"]
+    assert err < 1.1 * paper  # measured: House 0.351, Corridor 0.273

@@ -55,7 +55,7 @@ class CoverOptions:
     max_error: float = 0.02
     min_inliers: int = 15  # pairs with fewer verified matches take part in no triplet
     full_cover_max_edges: int = 20000  # above this, the full cover is a wider tree union
-    sequence_order: bool = True  # R4: images are a sequence in their given order
+    sequence_order: bool = True  # images may be a sequence in their given order: add its consecutive triplets
 
 
 @dataclass
@@ -292,10 +292,13 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
         full = triangles(pairs[spanning_tree_union(pairs, w, n, 3 * k)], n)
     else:
         full = triangles(pairs, n)
+    # Consecutive triplets (i-1, i, i+1), where the graph has them: R4's cover, and candidates
+    # for every method. The tree union prefers pairs with many matches, which in a video need
+    # not be near ones (a triplet (0, 1, 16) fixes camera 16 through a 1:16 baseline ratio).
     seq = np.zeros((0, 3), int)
-    if method == "r4":
-        seq = np.stack([np.arange(n - 2), np.arange(1, n - 1), np.arange(2, n)], 1) if n >= 3 else seq
-        pb = PairBlocks(n, graph.pairs, graph.F)
+    if options.sequence_order and n >= 3:
+        seq = np.stack([np.arange(n - 2), np.arange(1, n - 1), np.arange(2, n)], 1)
+        pb = PairBlocks(n, pairs, np.zeros((len(pairs), 3, 3)))
         seq = seq[(pb.index(seq[:, 0], seq[:, 1]) >= 0) & (pb.index(seq[:, 0], seq[:, 2]) >= 0) & (pb.index(seq[:, 1], seq[:, 2]) >= 0)]
     allt = np.unique(np.concatenate([seq, cand, full]), axis=0) if (len(cand) + len(full) + len(seq)) else np.zeros((0, 3), int)
     if len(allt) == 0:
@@ -326,7 +329,7 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
             reason[v] = "kept: consecutive triplet of the sequence"
         allowed = np.ones(len(allt), bool)
     else:
-        kept = in_cand.copy()
+        kept = in_cand | in_seq
         allowed = np.ones(len(allt), bool)
         if method in ("gpsfm", "gesfm"):
             for v in np.flatnonzero(collinear):
@@ -334,7 +337,8 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
             kept &= ~collinear
             allowed = ~collinear
         for v in np.flatnonzero(kept):
-            reason[v] = "kept: candidate (triangle of the spanning-tree union)"
+            reason[v] = ("kept: candidate (triangle of the spanning-tree union)" if in_cand[v]
+                         else "kept: consecutive triplet of the sequence")
     kept = _connect(kept, allowed, adj, allt, n, reason)
     if method in ("gpsfm", "gesfm") and kept.any():
         k_adj = _masked(adj, kept)

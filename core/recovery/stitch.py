@@ -14,9 +14,9 @@ translation are fitted by least squares on both centres.
 
 Transforms are 4x4 matrices in both cases, so all of them are computed in
 one batch and composed towards the root by pointer jumping (log depth
-batched products), not by a Python walk over the triplets. A camera takes
-its pose from the triplet that reaches it first, as a breadth-first walk
-would.
+batched products), not by a Python walk over the triplets. Every triplet that holds a camera then gives an estimate of it in the common
+frame; the camera takes the mean of the estimates that agree with their
+median, so that one badly recovered triplet cannot misplace it.
 """
 
 from __future__ import annotations
@@ -28,6 +28,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, shortest_path
 
 from ..geometry import project_to_so3
+
+NO_MATCHES_PENALTY = 1.0  # triplet qualities at or above this come from tensors alone (see recovery.triplets)
 
 
 @dataclass
@@ -154,6 +156,106 @@ def _similarity_edge(Rc, Cc, Rp, Cp) -> np.ndarray:
     return S
 
 
+def _group_sum(groups: np.ndarray, values: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Sum of values (k, ...) per group, for the sorted unique group ids `ids`."""
+    pos = np.searchsorted(ids, groups)
+    out = np.zeros((len(ids),) + values.shape[1:])
+    np.add.at(out, pos, values)
+    return out
+
+
+def _group_median(groups: np.ndarray, values: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Per-group median of each column of values (k, d)."""
+    pos = np.searchsorted(ids, groups)
+    count = np.bincount(pos, minlength=len(ids))
+    start = np.r_[0, np.cumsum(count)[:-1]]
+    med = np.zeros((len(ids), values.shape[1]))
+    for j in range(values.shape[1]):  # a loop over coordinates, not over cameras
+        v = values[np.lexsort((values[:, j], pos)), j]
+        med[:, j] = 0.5 * (v[start + (count - 1) // 2] + v[start + count // 2])
+    return med
+
+
+def _consensus_weights(groups: np.ndarray, values: np.ndarray, quality: np.ndarray, verified: np.ndarray):
+    """Which estimates of each camera to average.
+
+    Every triplet that holds a camera gives an estimate of it in the common
+    frame; taking the first one (as a plain breadth-first walk would) lets a
+    single badly recovered triplet misplace its camera. Estimates from
+    triplets whose scale rests on 3-view matches (`verified`) outvote the
+    others. With three or more, those within 3 robust sigmas of the
+    per-camera median are averaged; with fewer, the best-quality one is kept.
+    """
+    ids = np.unique(groups)
+    pos = np.searchsorted(ids, groups)
+    has_verified = np.zeros(len(ids), bool)
+    np.logical_or.at(has_verified, pos, verified)
+    use = verified | ~has_verified[pos]
+    g, v = groups[use], values[use]
+    count = np.bincount(pos[use], minlength=len(ids))
+    med = _group_median(g, v, ids)
+    r = np.linalg.norm(v - med[np.searchsorted(ids, g)], axis=1)
+    sigma = 1.4826 * _group_median(g, r[:, None], ids)[:, 0]
+    limit = np.maximum(3.0 * sigma, 1e-12 * np.maximum(np.linalg.norm(med, axis=1), 1e-300))
+    w = np.zeros(len(groups))
+    w[use] = (r <= limit[np.searchsorted(ids, g)]).astype(float)
+    # cameras with one or two usable estimates: the best-quality one alone
+    few = count[pos] < 3
+    qq = np.where(use, quality, np.inf)
+    order = np.lexsort((qq, pos))
+    best = order[np.r_[True, pos[order][1:] != pos[order][:-1]]]
+    w[few] = 0.0
+    w[best[few[best]]] = 1.0
+    return ids, w
+
+
+def _joint_centres(cams, ids, Rot, scale, shift, local, init, weights, tri_of, root, rounds: int = 3):
+    """All camera centres at once, by least squares over every triplet (Euclidean).
+
+    Each triplet t maps its local centres c into the common frame with its
+    own scale s_t and shift u_t (its rotation is kept from the tree):
+    C_i = s_t Q_t c_tk + u_t. Solving for every C_i, s_t and u_t together,
+    with the root triplet fixed, spreads the error over all triplets instead
+    of accumulating it along the tree's paths, and Cauchy reweighting keeps
+    a bad triplet from pulling its cameras.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.linalg import lsqr
+
+    trip, tpos = np.unique(tri_of, return_inverse=True)
+    m, n_c, k = len(trip), len(ids), len(cams)
+    ci = np.searchsorted(ids, cams)
+    q = np.einsum("kij,kj->ki", Rot, local)  # Q_t c_tk
+    s_t = np.zeros(m)
+    u_t = np.zeros((m, 3))
+    s_t[tpos], u_t[tpos] = scale, shift
+    r_pos = int(np.searchsorted(trip, root))
+    free = np.arange(m) != r_pos
+    col_of = -np.ones(m, int)
+    col_of[free] = np.arange(int(free.sum()))
+    n_free = int(free.sum())
+    fr = free[tpos]
+    rows, cols, vals = [], [], []
+    for d in range(3):
+        r = 3 * np.arange(k) + d
+        rows += [r, r[fr], r[fr]]
+        cols += [3 * ci + d, 3 * n_c + col_of[tpos[fr]], 3 * n_c + n_free + 3 * col_of[tpos[fr]] + d]
+        vals += [np.ones(k), -q[fr, d], -np.ones(int(fr.sum()))]
+    A = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                   shape=(3 * k, 3 * n_c + 4 * n_free)).tocsr()
+    b = np.where(fr[:, None], 0.0, s_t[r_pos] * q + u_t[r_pos]).ravel()
+    x = np.concatenate([init.ravel(), s_t[free], u_t[free].ravel()])
+    w = np.maximum(weights, 0.05)
+    for _ in range(rounds):
+        W = np.repeat(np.sqrt(w), 3)
+        x = lsqr(A.multiply(W[:, None]).tocsr(), b * W, x0=x, atol=1e-14, btol=1e-14, iter_lim=10000)[0]
+        e = np.linalg.norm((A @ x - b).reshape(k, 3), axis=1)
+        sigma = max(1.4826 * float(np.median(e)), 1e-300)
+        w = 1.0 / (1.0 + (e / (3.0 * sigma)) ** 2)
+    C = x[:3 * n_c].reshape(n_c, 3)
+    return C if np.all(np.isfinite(C)) else init
+
+
 def _compose_to_root(parent: np.ndarray, T: np.ndarray, normalise: bool) -> np.ndarray:
     """Pointer jumping: T_root[v] = T[root..] ... T[parent(v)] T[v], in log(depth) batched steps."""
     anc = parent.copy()
@@ -205,13 +307,8 @@ def stitch(triplets: np.ndarray, n: int, quality: np.ndarray, P: np.ndarray | No
         cams = tri[members].ravel()
         if len(np.unique(cams)) < min_cameras:
             continue
-        # the first placement of each camera: smallest depth, then best quality
-        key = np.lexsort((np.repeat(q[members], 3), np.repeat(depth[members], 3), cams))
-        cams_sorted = cams[key]
-        firsts = key[np.r_[True, cams_sorted[1:] != cams_sorted[:-1]]]
-        tri_of = members[firsts // 3]
-        slot = firsts % 3
-        ids = cams[firsts]
+        tri_of = np.repeat(members, 3)
+        slot = np.tile(np.arange(3), len(members))
         Tm = T[tri_of]
         if euclidean:
             Rl, Cl = R[usable], C[usable]
@@ -219,9 +316,24 @@ def stitch(triplets: np.ndarray, n: int, quality: np.ndarray, P: np.ndarray | No
             Rot = Tm[:, :3, :3] / scale[:, None, None]
             Rg = Rl[tri_of, slot] @ np.swapaxes(Rot, 1, 2)
             Cg = np.einsum("kij,kj->ki", Tm[:, :3, :3], Cl[tri_of, slot]) + Tm[:, :3, 3]
-            out.append(Stitched(ids, None, project_to_so3(Rg), Cg, usable[members], depth[members]))
+            ids, w = _consensus_weights(cams, Cg, q[tri_of], q[tri_of] < NO_MATCHES_PENALTY)
+            Cm = _group_sum(cams, Cg * w[:, None], ids) / _group_sum(cams, w, ids)[:, None]
+            Cm = _joint_centres(cams, ids, Rot, scale, Tm[:, :3, 3], Cl[tri_of, slot], Cm, w, tri_of,
+                                root=members[np.argmin(depth[members])])
+            Rm = project_to_so3(_group_sum(cams, (Rg * w[:, None, None]).reshape(-1, 9), ids).reshape(-1, 3, 3))
+            out.append(Stitched(ids, None, Rm, Cm, usable[members], depth[members]))
         else:
             Pg = P[usable][tri_of, slot] @ np.linalg.inv(Tm)
             Pg /= np.linalg.norm(Pg, axis=(1, 2), keepdims=True)
-            out.append(Stitched(ids, Pg, None, None, usable[members], depth[members]))
+            # one sign per camera: that of its first placement (smallest depth, best quality)
+            key = np.lexsort((q[tri_of], depth[tri_of], cams))
+            first = key[np.r_[True, cams[key][1:] != cams[key][:-1]]]
+            ref = dict(zip(cams[first].tolist(), first.tolist()))
+            refs = np.array([ref[c] for c in cams.tolist()])
+            Pg *= np.sign(np.sum(Pg * Pg[refs], axis=(1, 2)))[:, None, None]
+            flat = Pg.reshape(-1, 12)
+            ids, w = _consensus_weights(cams, flat, q[tri_of], q[tri_of] < NO_MATCHES_PENALTY)
+            Pm = (_group_sum(cams, flat * w[:, None], ids) / _group_sum(cams, w, ids)[:, None]).reshape(-1, 3, 4)
+            Pm /= np.linalg.norm(Pm, axis=(1, 2), keepdims=True)
+            out.append(Stitched(ids, Pm, None, None, usable[members], depth[members]))
     return sorted(out, key=lambda s: len(s.cameras), reverse=True)

@@ -39,6 +39,39 @@ def _fit(blocks_hat: np.ndarray, blocks: np.ndarray) -> np.ndarray:
 
 
 _PAIRS = ((0, 1), (0, 2), (1, 2))
+from .stitch import NO_MATCHES_PENALTY  # quality offset of triplets without 3-view matches (virtual cameras)
+
+
+def _point_quality(P: np.ndarray, tri_corr, fit: np.ndarray) -> np.ndarray:
+    """Stitching preference per triplet (lower is better).
+
+    Triplets with 3-view matches: the median reprojection error of those
+    matches (normalised units), which also checks the scale along a line.
+    Others: 1 + their tensor fit, so that a triplet whose scale rests on
+    matches is preferred wherever one is available.
+    """
+    from .projective import _three_view_residuals
+
+    m = len(P)
+    q = NO_MATCHES_PENALTY + fit
+    if tri_corr is None or len(tri_corr[0]) == 0:
+        return q
+    owner, xa, xb, xc = tri_corr
+    ok = np.all(np.isfinite(P[owner]), axis=(1, 2, 3))
+    owner = owner[ok]
+    if len(owner) == 0:
+        return q
+    r = _three_view_residuals(P[:, 0], P[:, 1], P[:, 2], owner, np.stack([xa[ok], xb[ok], xc[ok]], axis=1))
+    e = np.sqrt(np.sum(r.reshape(-1, 3, 2) ** 2, axis=2)).mean(axis=1)
+    order = np.lexsort((e, owner))
+    o, es = owner[order], e[order]
+    start = np.searchsorted(o, np.arange(m), side="left")
+    count = np.bincount(o, minlength=m)
+    has = count >= 3
+    med = es[np.minimum(start + count // 2, len(es) - 1)]
+    q[has] = med[has]
+    q[~np.isfinite(fit)] = np.inf
+    return q
 
 
 def _upper(M: np.ndarray) -> np.ndarray:
@@ -94,11 +127,11 @@ def recover_projective(Y: PairBlocks, triplets: np.ndarray, collinear: np.ndarra
         Pc = Mc + ec[:, :, None] * a[:, None, :]
         P[idx] = np.stack([Pa, Pb, Pc], axis=1)
     ok = np.all(np.isfinite(P), axis=(1, 2, 3))
-    quality = np.full(m, np.inf)
+    fit = np.full(m, np.inf)
     if np.any(ok):
         rep = np.stack([fundamental_from_cameras(P[ok, a], P[ok, b]) for a, b in _PAIRS], axis=1)
-        quality[ok] = _fit(_upper(M[ok]), rep)
-    return TripletCameras(t, quality, P=P)
+        fit[ok] = _fit(_upper(M[ok]), rep)
+    return TripletCameras(t, _point_quality(P, tri_corr, fit), P=P)
 
 
 def recover_euclidean(Y: PairBlocks, triplets: np.ndarray, collinear: np.ndarray,
@@ -123,7 +156,8 @@ def recover_euclidean(Y: PairBlocks, triplets: np.ndarray, collinear: np.ndarray
                               None if hp is None else hp[used])
     Rt, Ct, closure = triplet_poses(R[remap[tp]], tt[remap[tp]], collinear, tri_corr)
     rep = np.stack([Rt[:, a] @ skew(Ct[:, a] - Ct[:, b]) @ np.swapaxes(Rt[:, b], 1, 2) for a, b in _PAIRS], axis=1)
-    quality = _fit(Y.blocks[tp], rep)
-    quality[~np.isfinite(closure)] = np.inf
-    quality[~np.all(np.isfinite(Ct), axis=(1, 2))] = np.inf
-    return TripletCameras(t, quality, R=Rt, C=Ct)
+    fit = _fit(Y.blocks[tp], rep)
+    fit[~np.isfinite(closure)] = np.inf
+    fit[~np.all(np.isfinite(Ct), axis=(1, 2))] = np.inf
+    P = np.concatenate([Rt, -(Rt @ Ct[..., None])], axis=-1)
+    return TripletCameras(t, _point_quality(P, tri_corr, fit), R=Rt, C=Ct)

@@ -23,19 +23,26 @@ Why it is built this way:
   cost stays in pixels while the numbers stay near 1.
 - Solver. Levenberg-Marquardt with analytic Jacobians, Huber weights (IRLS:
   the quadratic model majorises the Huber cost, so the gain ratio is safe),
-  Marquardt's diagonal damping and Nielsen's damping update. Points are
-  eliminated by the Schur complement; the reduced camera system (11 n square)
-  is dense for the scene sizes of this project (n <= a few hundred) and is
-  solved by Cholesky; past DENSE_LIMIT unknowns it is assembled sparse (only
-  camera pairs that share points) and factorised by SuperLU. It is assembled from per-camera-pair products of the
-  point-eliminated Jacobian blocks (one BLAS product per pair of cameras that
-  share points), which measured 3x faster than a block-sparse (BSR) product
-  and 13x faster than stacked per-observation-pair products on a
-  Sphinx-sized problem. Everything per observation or per point is batched
-  numpy; the only Python loops run over cameras, camera pairs and iterations.
+  Marquardt's diagonal damping and Nielsen's damping update; the first round
+  follows a graduated Huber schedule (see ProjectiveBAOptions.graduated).
+  Points are eliminated by the Schur complement. The reduced camera system
+  (11 n square) is dense for the scene sizes of this project (n up to a few
+  hundred) and solved by Cholesky; past DENSE_LIMIT unknowns it is assembled
+  sparse (only camera pairs that share points) and factorised by SuperLU.
+  Its blocks come from one BLAS product per pair of cameras that share
+  points, which measured 3x faster than a block-sparse (BSR) product and 13x
+  faster than stacked per-observation-pair products on a Sphinx-sized
+  problem. Everything per observation or per point is batched numpy; the
+  only Python loops run over cameras, camera pairs and iterations.
+- Measured alternatives (tests/refine/bench_projective.py, 20 cameras, 5000
+  points): this solver 0.9 s to 1.05 px; scipy.optimize.least_squares (trf,
+  lsmr, sparse analytic Jacobian) 47 s and 500 evaluations to 1.48 px, its
+  inexact steps stalling on the gauge-deficient system; pyceres with a Python
+  cost function per observation (DENSE_SCHUR) 8.3 s, and 713 s without
+  converging at the Sphinx size, the per-residual Python callbacks dominating.
 
 `schur_levenberg_marquardt` is model-agnostic: `core.refine.selfcalib` uses it
-for the Euclidean profile refinement of the focal length.
+for the Euclidean refinement of the focal length (with global parameters).
 """
 
 from __future__ import annotations
@@ -86,7 +93,13 @@ class ProjectiveBAOptions:
         exp(-8) = 3e-4 (Rayleigh tail), so only real mismatches go.
     max_iterations, function_tolerance, parameter_tolerance: per round; stop
         when the relative cost decrease of an accepted step falls below
-        function_tolerance, or the step below parameter_tolerance.
+        function_tolerance, or the step below parameter_tolerance. 200: near-
+        collinear sequences crawl along narrow valleys (Corridor from the
+        averaging's 25 px start needs about 150 iterations in all).
+    refine_points_first: refine each point against the starting cameras
+        before the first round (least squares, then Huber). On Corridor this
+        took the result from 3.8 px (points triangulated near the epipole,
+        8500 px off, dominating the start) to 0.23 px.
     graduated: the first round starts in least squares and shrinks the Huber
         threshold (3x the median residual, then /4 per level) down to
         huber_px. From a start tens of pixels off, a 1 px Huber loss behaves
@@ -98,11 +111,12 @@ class ProjectiveBAOptions:
     min_track_length: int = 3
     rounds: int = 2
     outlier_px: float = 4.0
-    max_iterations: int = 100
+    max_iterations: int = 200
     function_tolerance: float = 1e-6
     parameter_tolerance: float = 1e-10
     initial_damping: float = 1e-4
     graduated: bool = True
+    refine_points_first: bool = True
 
 
 @dataclass
@@ -784,6 +798,13 @@ def projective_bundle_adjust(P: np.ndarray, X: np.ndarray, tracks: Tracks,
         if r == 0:
             before = float(np.mean(np.linalg.norm(e0, axis=1)))
             first_round_obs = o
+            if options.refine_points_first:
+                # points first, against the starting cameras (each point alone,
+                # least squares then Huber): a start whose points were
+                # triangulated badly, near an epipole or the plane at infinity,
+                # otherwise costs the joint problem most of its iterations
+                Xs = refine_points(Pn, Xn[pts], cam, pt, xn, k_px, np.inf, iterations=10)
+                Xn[pts] = refine_points(Pn, Xs, cam, pt, xn, k_px, 3.0 * options.huber_px, iterations=10)
 
         def prog(f, msg, r=r):
             if progress is not None:

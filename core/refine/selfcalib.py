@@ -19,7 +19,7 @@ Steps, and why:
    equations on w*_i = P_i Q* P_i^T (w12 = w13 = w23 = 0, w11 = w22, and a
    weak focal prior w11 = w22 = f0^2 w33), with Pollefeys' reweighting by
    w33, then rank 3 and positive semidefiniteness enforced. One start per
-   focal guess f0 (0.4 .. 3 x max(w, h)), since the cost has local minima.
+   focal guess f0 (0.4 .. 10 x max(w, h)), since the cost has local minima.
 3. Nonlinear refinement of (p, f) per start, minimising the deviation of each
    camera's intrinsics K_i = RQ(P_i H) from the constraints (skew / f, log
    aspect ratio, principal point offset in image units, log f_i / f), which
@@ -29,18 +29,23 @@ Steps, and why:
    constraints but splits the points).
 4. Cheirality resolves the remaining point reflection (H -> H diag(1,1,1,-1)),
    so the points are in front of the cameras.
-5. Near-critical motion. Forward motion with little rotation (a car on a
+5. Euclidean refinement (when tracks are given): poses, points, the shared
+   focal length and the principal point (under a prior around the image
+   centre) are adjusted on the reprojection error, with
+   K = [[f, 0, cx], [0, f, cy], [0, 0, 1]]: the maximum-likelihood focal
+   length, which the constraints only approximate (measured on noisy random
+   layouts: median focal error 0.49% -> 0.16%).
+6. Near-critical motion. Forward motion with little rotation (a car on a
    straight road) leaves the focal length almost unobservable from the
-   constraints alone: pure translation fits every focal exactly. When tracks
-   are given and the cameras rotate less than `critical_rotation_deg`, the
-   focal length is chosen instead by the Euclidean reprojection error: for
-   each f of a log grid, the upgrade with f fixed is refined by a Euclidean
-   bundle adjustment (poses, points and the principal point under a prior
-   around the image centre, K = [[f, 0, cx], [0, f, cy], [0, 0, 1]]) on a
-   subset of the tracks; the best grid point then starts one joint
-   adjustment with f free on all tracks (the minimum of the profile of f).
-   The small rotation and the principal point prior are what pin the focal
-   length; how well depends on the rotation, which the tests measure.
+   constraints alone: pure translation fits every focal exactly. When the
+   cameras rotate less than `critical_rotation_deg`, the refinement starts
+   from a grid search instead: for each f of a log grid, the upgrade with f
+   fixed is refined by the Euclidean adjustment at that f on a subset of the
+   tracks, and the best grid point starts the joint adjustment (the minimum
+   of the profile of f). The profile's curvature also gives an error bar,
+   info["focal_std_rel"]. The small rotation and the principal point prior
+   are what pin the focal length; how well depends on the rotation, which
+   the tests and tests/refine/bench_selfcalib.py measure.
 
 The Euclidean adjustment reuses the Levenberg-Marquardt / Schur solver of
 `core.refine.projective` with a 6-parameter pose per camera.
@@ -69,13 +74,20 @@ class SelfCalibOptions:
         one camera (a video, a sequence, a track file). Sharing removes n-1
         unknowns and is what makes near-critical sequences solvable at all;
         photo collections of mixed zoom should pass False.
-    focal_guesses: starting focal lengths, in units of max(width, height).
+    focal_guesses: starting focal lengths, in units of max(width, height):
+        from wide angle (0.4) to telephoto (10; the Oxford dinosaur turntable
+        needs 4.5: its 656 px wide images have a ~2900 px focal length, and
+        every start below 3 ended at f -> 0).
     weight_*: weights of the constraint residuals (skew / f, log aspect,
         principal point offset / max(w, h), log f_i / f). Skew, aspect and a
         shared focal are physical equalities (weight 1); the principal point
         is a prior (true offsets are a few percent of the image).
-    focal_search: "auto" (the Euclidean focal search when tracks are given and
-        the motion is near-critical), "always" or "never".
+    focal_search: with tracks, the upgrade ends with a Euclidean adjustment of
+        poses, points, the shared focal length and the principal point (under
+        its prior), which is the reprojection-error estimate of f. "auto"
+        starts it from the algebraic upgrade, or from a grid search over f
+        when the motion is near-critical; "always" always runs the grid;
+        "never" returns the algebraic upgrade.
     critical_rotation_deg: below this largest rotation between the reference
         camera and any other, the motion counts as near-critical.
     focal_range, focal_grid: the focal search grid (log-spaced), in units of
@@ -84,28 +96,29 @@ class SelfCalibOptions:
     ba_iterations: iteration cap of each grid adjustment.
     search_tracks: tracks (a fixed random subset) used on the grid; the final
         joint adjustment uses all of them.
-    principal_point_sigma: in the focal search, the principal point is refined
-        with a Gaussian prior of this std (in units of max(w, h)) around the
-        image centre; 0 fixes it at the centre, None leaves it free. Measured
-        on the KITTI trajectory (true principal point 11 px off centre):
-        fixing it biases the focal by +0.4% (frames 0-45 step 5) and +61%
-        (frames 0-9), leaving it free is unbiased but noisier.
+    focal_prior_sigma: relative std of a weak prior on f at the algebraic
+        estimate in the final adjustment; None (default): no prior. Measured
+        (0.3) on KITTI 0.5 px: frames 0-45 step 5 got worse (one of 5 seeds
+        past 5%, pulled towards a -30% algebraic estimate) and frames 0-9,
+        where the images do not fix f, stayed far off (median 46% instead of
+        101%, the algebraic estimate itself being 17% off): not worth it.
     """
 
     shared_focal: bool | None = None
-    focal_guesses: tuple[float, ...] = (0.4, 0.6, 0.9, 1.3, 2.0, 3.0)
+    focal_guesses: tuple[float, ...] = (0.4, 0.6, 0.9, 1.3, 2.0, 3.0, 4.5, 7.0, 10.0)
     weight_skew: float = 1.0
     weight_aspect: float = 1.0
     weight_principal_point: float = 0.3
     weight_focal: float = 1.0
     focal_search: str = "auto"
     critical_rotation_deg: float = 15.0
-    focal_range: tuple[float, float] = (0.25, 4.0)
-    focal_grid: int = 11
+    focal_range: tuple[float, float] = (0.25, 10.0)
+    focal_grid: int = 13
     huber_px: float = 1.5
     ba_iterations: int = 50
     principal_point_sigma: float | None = 0.02
     search_tracks: int = 600
+    focal_prior_sigma: float | None = None
 
 
 @dataclass
@@ -406,10 +419,11 @@ class _EuclideanModel:
 
 
 def euclidean_adjust(sizes, theta, R, C, Xh, cam, pt, xy, free=(), prior_sigma=None, huber_px=1.0,
-                     max_iterations=50, tolerance=1e-7, cancel=None):
+                     max_iterations=50, tolerance=1e-7, cancel=None, prior_mean=None):
     """Bundle adjustment of poses, points and the shared intrinsics entries `free`
     of theta = (f, du, dv) (see `_EuclideanModel`), with an optional Gaussian
-    prior (zero mean, std prior_sigma per free entry; f's mean is not used).
+    prior: std prior_sigma per free entry, mean prior_mean (default 0 for the
+    principal point offsets and the start for f).
 
     Observations (cam, pt, xy in pixels); Xh (N, 4) homogeneous points.
     Returns (R, C, Xh, theta, robust cost (with the prior), LMReport).
@@ -421,7 +435,8 @@ def euclidean_adjust(sizes, theta, R, C, Xh, cam, pt, xy, free=(), prior_sigma=N
     theta = np.asarray(theta, float)
     offset = None
     if prior_sigma is not None and len(free):
-        offset = tuple(theta[k] if k > 0 else 0.0 for k in free)
+        mean = prior_mean if prior_mean is not None else tuple(0.0 if k > 0 else theta[k] for k in free)
+        offset = tuple(theta[k] - mu for k, mu in zip(free, mean))
     settings = LMSettings(huber=huber_px, max_iterations=max_iterations, function_tolerance=tolerance,
                           parameter_tolerance=1e-12, global_prior_sigma=prior_sigma if len(free) else None,
                           global_prior_offset=offset)
@@ -659,11 +674,10 @@ def _focal_search(frame, P, reg_idx, sizes, Xh, tracks, reg, p_alg, f_alg, o: Se
         memo[key] = (cost, (H, Rb, Cb, Xb, f, p, th))
         return cost
 
-    std_rel, b, grid, costs = np.nan, -1, np.zeros(0), np.zeros(0)
     if not grid_search:
         _H, _K, Rg, Cg, _Xm, _frac, _ok = _upgrade_from(frame, P, p_alg, f_alg, reg_idx, Xh, (cam, trk))
         f_grid, th = f_alg, np.array([f_alg, 0.0, 0.0])
-        return _joint(frame, P, reg_idx, sizes, Xh, cam, pt, xy, pts, Rg, Cg, th, free, prior, o,
+        return _joint(frame, P, reg_idx, sizes, Xh, cam, pt, xy, pts, Rg, Cg, th, free, prior, o, f_alg,
                       {"refined": True, "focal_grid_search": False})
     lo, hi = np.log(o.focal_range[0]), np.log(o.focal_range[1])
     grid = np.linspace(lo, hi, o.focal_grid)
@@ -689,20 +703,28 @@ def _focal_search(frame, P, reg_idx, sizes, Xh, tracks, reg, p_alg, f_alg, o: Se
             "focal_profile": [(float(np.exp(g) * smax[0]), float(c)) for g, c in zip(grid, costs)],
             "focal_grid_px": float(f_grid * smax[0]), "search_tracks": int(len(sub)),
             "focal_std_rel": std_rel, "focal_at_bound": bool(b in (0, len(grid) - 1))}
-    return _joint(frame, P, reg_idx, sizes, Xh, cam, pt, xy, pts, Rg, Cg, th, free, prior, o, info)
+    return _joint(frame, P, reg_idx, sizes, Xh, cam, pt, xy, pts, Rg, Cg, th, free, prior, o, f_alg, info)
 
 
-def _joint(frame, P, reg_idx, sizes, Xh, cam, pt, xy, pts, Rg, Cg, th, free, prior, o, info):
+def _joint(frame, P, reg_idx, sizes, Xh, cam, pt, xy, pts, Rg, Cg, th, free, prior, o, f_alg, info):
     """All points against the poses (Rg, Cg), then one Euclidean adjustment of
-    poses, points, f and the principal point (under its prior)."""
+    poses, points, f and the principal point (under its prior).
+
+    f has a weak prior (std focal_prior_sigma, relative) at the algebraic
+    estimate f_alg when that is inside focal_range: negligible when the images
+    fix f (a few percent), it keeps f at the constraint-based value when they
+    do not, instead of wherever a flat profile happens to bottom out."""
     smax = sizes[reg_idx].max(axis=1)
     probe_all = _EuclideanModel(sizes[reg_idx], cam, pt, xy)
     K = probe_all.K(th)
     Pm = K @ np.concatenate([Rg, -(Rg @ Cg[:, :, None])], axis=2)
     X0 = refine_points(Pm, _dlt(Pm, cam, pt, xy, len(pts)), cam, pt, xy, np.ones(len(cam)), o.huber_px)
-    pri = None if prior is None else (1e6,) + prior
+    use_fp = o.focal_prior_sigma is not None and o.focal_range[0] <= f_alg <= o.focal_range[1]
+    f_sig = o.focal_prior_sigma * f_alg if use_fp else 1e6
+    pri = (f_sig,) + (prior if prior is not None else (1e6,) * len(free))
+    mean = (f_alg if use_fp else th[0],) + (0.0,) * len(free)
     Rb, Cb, Xb, th, cost, rep = euclidean_adjust(sizes[reg_idx], th, Rg, Cg, X0, cam, pt, xy, (0,) + free, pri,
-                                                 o.huber_px, 2 * o.ba_iterations, tolerance=1e-9)
+                                                 o.huber_px, 2 * o.ba_iterations, tolerance=1e-7, prior_mean=mean)
     f = float(th[0])
     K = probe_all.K(th)
     # the adjustment moved the gauge a little: back to the canonical frame

@@ -47,7 +47,7 @@ def test_noise_free_upgrade_is_exact(layout):
     tracks, kept = tracks_from_scene(scene, 0.0, rng)
     H = random_projective(rng)
     P, X = _projective(scene, kept, H)
-    up = metric_upgrade(P, scene.sizes, X, tracks)
+    up = metric_upgrade(P, scene.sizes, X, tracks, SelfCalibOptions(focal_search="never"))
     assert np.max(np.abs(up.focal / scene.K[:, 0, 0] - 1)) < 1e-7
     np.testing.assert_allclose(up.K, scene.K, atol=1e-5)
     np.testing.assert_allclose(up.K_pinhole, scene.K, atol=1e-5)  # the synthetic principal point is the centre
@@ -62,7 +62,15 @@ def test_noise_free_upgrade_is_exact(layout):
     pts = (scene.points[kept] - scene.C[0]) @ scene.R[0].T / s
     np.testing.assert_allclose(up.points, pts, atol=1e-6)
     assert np.all(_depths(up, tracks) > 0) and up.info["cheirality"] == 1.0
-    assert not up.info["refined"]  # general motion: no focal search needed
+    assert not up.info["refined"] and not up.info["near_critical"]
+    # the default ends with the Euclidean adjustment, which stays exact
+    ref = metric_upgrade(P, scene.sizes, X, tracks)
+    assert ref.info["refined"] and not ref.info["focal_grid_search"]
+    assert np.max(np.abs(ref.focal / scene.K[:, 0, 0] - 1)) < 1e-7
+    np.testing.assert_allclose(ref.K_pinhole, scene.K, atol=1e-4)
+    np.testing.assert_allclose(ref.C, Ct, atol=1e-7)
+    np.testing.assert_allclose(ref.points, pts, atol=1e-6)
+    assert ref.info["H_fit"] < 1e-9
 
 
 def test_reflections_are_resolved_by_cheirality():

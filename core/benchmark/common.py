@@ -1,0 +1,132 @@
+"""Shared pieces of the benchmarks: Linea on a prepared input, rows, tables, JSON and plots."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ..evaluate import pose_errors
+
+
+def median(values) -> float:
+    v = [x for x in values if x is not None and np.isfinite(x)]
+    return float(np.median(v)) if v else float("nan")
+
+
+def fmt(x, digits=3) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    return f"{x:.{digits}f}"
+
+
+def markdown_table(rows: list[dict], columns: list[tuple[str, str, int]]) -> str:
+    """columns: (key, header, digits)."""
+    head = "| " + " | ".join(h for _, h, _ in columns) + " |"
+    sep = "|" + "|".join("---" for _ in columns) + "|"
+    body = ["| " + " | ".join(fmt(r.get(k), d) if not isinstance(r.get(k), str) else r[k] for k, _, d in columns) + " |"
+            for r in rows]
+    return "\n".join([head, sep, *body])
+
+
+def write_json(path: Path, data) -> None:
+    def plain(o):
+        if isinstance(o, dict):
+            return {str(k): plain(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [plain(v) for v in o]
+        if isinstance(o, np.ndarray):
+            return plain(o.tolist())
+        if isinstance(o, (np.floating, float)):
+            return None if not math.isfinite(float(o)) else float(o)
+        if isinstance(o, (np.integer,)):
+            return int(o)
+        if isinstance(o, Path):
+            return str(o)
+        return o
+
+    Path(path).write_text(json.dumps(plain(data), indent=2) + "\n")
+
+
+def linea_on_graph(inputs, options, truth=None) -> dict:
+    """Run Linea's stages after the input stage; errors before and after BA when truth is given."""
+    from .. import pipeline
+
+    t0 = time.perf_counter()
+    try:
+        method, _, cover = pipeline.make_cover(inputs.graph, options)
+        avg = pipeline.run_averaging(inputs, cover, options)
+        before = pipeline.run_recovery(inputs, avg, options)
+        t_solve = time.perf_counter() - t0
+        after, _ = pipeline.refine(before, options)
+    except Exception as e:  # the method cannot reconstruct this input: a failed row
+        return {"error": f"{type(e).__name__}: {e}", "seconds": time.perf_counter() - t0, "registered_fraction": 0.0}
+    seconds = time.perf_counter() - t0
+    n = inputs.graph.n_images
+    m0, m1 = before[0], after[0]
+    row = {"method_used": method, "seconds": seconds, "seconds_before_ba": t_solve,
+           "registered_fraction": m1.n_registered / n, "n_models": len(after),
+           "reprojection_px": m1.mean_reprojection_error(), "reprojection_px_before_ba": m0.mean_reprojection_error(),
+           "triplets": int(cover.kept.sum()), "virtual_cameras": 0 if avg.virtual is None else int(avg.virtual.n)}
+    if m1.K is not None and m1.metric:
+        row["focal_px"] = float(np.median(m1.K[m1.registered, 0, 0]))
+    if truth is not None and m1.metric:
+        R, C = truth
+        if m0.metric:
+            row["position_error_before_ba"] = pose_errors(m0.R, m0.C, m0.registered, R, C).mean_position
+        e = pose_errors(m1.R, m1.C, m1.registered, R, C)
+        row["position_error"] = e.mean_position
+        row["rotation_error_deg"] = e.mean_rotation
+    return row
+
+
+def peer_row(result, truth=None) -> dict:
+    n = len(result.registered)
+    row = {"seconds": result.seconds, "registered_fraction": float(result.registered.sum()) / n,
+           "reprojection_px": result.mean_reprojection_error_px, "n_models": result.n_models}
+    if result.error:
+        row["error"] = result.error
+    if np.isfinite(result.focal).any():
+        row["focal_px"] = float(np.nanmedian(result.focal))
+    if truth is not None and result.registered.sum() >= 2:
+        R, C = truth
+        e = pose_errors(result.R, result.C, result.registered, R, C)
+        row["position_error"] = e.mean_position
+        row["rotation_error_deg"] = e.mean_rotation
+    return row
+
+
+def plot(path: Path, series: dict, xlabel: str, ylabel: str, title: str, loglog: bool = False) -> bool:
+    """A line plot of {label: (x, y)}; False when matplotlib is missing (an optional extra)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    for label, (x, y) in series.items():
+        ax.plot(x, y, "o-", label=label)
+    if loglog:
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+def with_method(options, method: str):
+    return replace(options, method=method)

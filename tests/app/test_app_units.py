@@ -1,0 +1,172 @@
+"""The app's Qt-free parts (layouts, stage planning, option files, projects, view data, the
+off-screen 3D scene), and the settings panel's contract with core's defaults.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app import inspect_data, layout, project, scene_build
+from app.options_io import options_from_dict, options_to_dict
+from app.staging import first_stage_to_run
+from app_helpers import synthetic_result
+from core.pipeline import PipelineOptions
+
+
+@pytest.fixture(scope="module")
+def mixed():
+    return synthetic_result("mixed")
+
+
+def test_spring_layout_is_deterministic_and_finite():
+    edges = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [0, 2]])
+    a = layout.spring_layout(4, edges, np.arange(5) + 1.0, seed=3)
+    b = layout.spring_layout(4, edges, np.arange(5) + 1.0, seed=3)
+    assert np.array_equal(a, b) and np.all(np.isfinite(a))
+    assert np.ptp(a, axis=0).max() == pytest.approx(1.0)
+    d = np.linalg.norm(a[:, None] - a[None], axis=2)[np.triu_indices(4, 1)]
+    assert d.min() > 0.05  # nodes do not collapse
+
+
+def test_sequence_layout_of_triplets_is_one_to_one():
+    n = 12
+    t = np.array([(a, b, c) for a in range(n) for b in range(a + 1, n) for c in range(b + 1, n)])
+    p = layout.sequence_layout_triplets(t)
+    assert len(np.unique(np.round(p, 9), axis=0)) == len(t)
+    consecutive = (t[:, 2] - t[:, 0]) == 2
+    assert np.allclose(p[consecutive, 1], p[consecutive, 1].max())  # one bottom row (screen y down)
+
+
+def test_plan_positions_keep_a_straight_path_straight():
+    C = np.c_[np.zeros(10), np.zeros(10), np.arange(10.0)]
+    p = layout.plan_positions(C, up=np.array([0, -1.0, 0]))
+    assert np.linalg.matrix_rank(p - p.mean(0), tol=1e-9) == 1
+
+
+def test_options_round_trip_through_json():
+    o = PipelineOptions(method="r4", focal=700.0)
+    o = replace(o, solver=replace(o.solver, cover=replace(o.solver.cover, angle_cos_threshold=0.99)))
+    unknown = []
+    back = options_from_dict(options_to_dict(o), unknown=unknown)
+    assert back == o and unknown == []
+    d = options_to_dict(o)
+    d["solver"]["cover"]["no_such_option"] = 1
+    back = options_from_dict(d, unknown=unknown)
+    assert back == o and unknown == ["solver.cover.no_such_option"]
+
+
+def test_first_stage_to_run(mixed):
+    r, path = mixed, Path("synthetic-mixed")
+    o = r.options
+    assert first_stage_to_run(None, None, path, o) == "input"
+    assert first_stage_to_run(r, path, Path("elsewhere"), o) == "input"
+    assert first_stage_to_run(r, path, path, replace(o, frontend=replace(o.frontend, overlap=3))) == "input"
+    assert first_stage_to_run(r, path, path, replace(o, frontend=replace(o.frontend, threads=7))) == "cover"
+    cov = replace(o.solver.cover, epipole_threshold=0.05)
+    assert first_stage_to_run(r, path, path, replace(o, solver=replace(o.solver, cover=cov))) == "cover"
+    assert first_stage_to_run(r, path, path, replace(o, method="r4")) == "cover"
+    assert first_stage_to_run(r, path, path, replace(o, seed=5)) == "averaging"
+    assert first_stage_to_run(r, path, path, replace(o, bundle_adjustment=True)) == "refine"
+
+
+def test_project_round_trip(mixed, tmp_path):
+    folder = tmp_path / "p"
+    inp = tmp_path / "images"
+    inp.mkdir()
+    project.save_project(folder, inp, mixed.options, mixed)
+    p = project.load_project(folder)
+    assert p.warnings == [] and p.options == mixed.options and p.input_path == inp.resolve()
+    assert p.result is not None and p.result.cover.summary() == mixed.cover.summary()
+    # moved together with its input, the project still finds it (relative path)
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    (tmp_path / "p").rename(moved / "p")
+    inp.rename(moved / "images")
+    assert project.load_project(moved / "p").input_path == (moved / "images").resolve()
+    with pytest.raises(project.ProjectError):
+        project.load_project(tmp_path)
+
+
+def test_truncated_result_is_a_warning_not_a_crash(mixed, tmp_path):
+    project.save_project(tmp_path / "p", None, mixed.options, mixed)
+    f = tmp_path / "p" / project.RESULT_FILE
+    f.write_bytes(f.read_bytes()[:100])
+    p = project.load_project(tmp_path / "p")
+    assert p.result is None and "could not be read" in p.warnings[0] and p.options == mixed.options
+
+
+def test_session_folder_is_per_input(tmp_path, monkeypatch):
+    monkeypatch.setenv("LINEA_CACHE_DIR", str(tmp_path))
+    a, b = project.session_folder(tmp_path / "a"), project.session_folder(tmp_path / "b")
+    assert a != b and a.parent == tmp_path and a == project.session_folder(tmp_path / "a")
+
+
+def test_view_data(mixed):
+    r = mixed
+    roles = inspect_data.camera_roles(r)
+    assert set(roles) <= {"normal", "collinear", "unregistered"} and "collinear" in roles
+    res = inspect_data.pair_residuals(r)
+    used = inspect_data.averaged_pairs(r)
+    assert np.all(np.isfinite(res[used])) and np.all(np.isnan(res[~used]))
+    assert np.all(res[used] < 0.5)
+    adj = inspect_data.triplet_adjacency(r.cover.triplets)
+    t = r.cover.triplets
+    for a, b in adj:
+        assert len(set(t[a]) & set(t[b])) == 2
+    k = int(np.flatnonzero(r.cover.kept & r.cover.collinear)[0])
+    info = inspect_data.triplet_info(r, k)
+    assert info.collinear and info.angle_deg < info.angle_threshold_deg
+    assert info.virtual is not None and info.match is not None and info.match_is_virtual
+    assert info.virtual_centre is not None and np.all(np.isfinite(info.virtual_centre))
+    # the chosen match satisfies the epipolar lines drawn through it (to pixel noise)
+    for img in range(3):
+        x = np.r_[info.match[img], 1.0]
+        for q in range(2):
+            l = info.epipolar_lines[img, q]
+            assert abs(l @ x) / np.hypot(l[0], l[1]) < 5.0
+    g = inspect_data.triplet_info(r, int(np.flatnonzero(r.cover.kept & ~r.cover.collinear)[0]))
+    assert not g.collinear and g.virtual is None and g.angle_deg >= g.angle_threshold_deg
+    assert math.isfinite(g.averaging_residual)
+
+
+def test_offscreen_scene_png(mixed, tmp_path):
+    """The 3D scene renders without any display (pyvista off screen), frusta and virtual cameras included."""
+    from PIL import Image
+
+    d = scene_build.scene_data(mixed)
+    assert len(d.ids) == mixed.models[0].n_registered and len(d.virtual_nodes) > 0
+    pts, lines = scene_build.frustum_lines(d, d.ids, 1.0)
+    assert len(pts) == 5 * len(d.ids) and len(lines) == 3 * 8 * len(d.ids)
+    out = scene_build.render_png(mixed, tmp_path / "scene.png", size=(480, 320), camera=int(d.ids[0]))
+    a = np.asarray(Image.open(out).convert("RGB"), float)
+    assert a.shape == (320, 480, 3) and a.std() > 4
+    yellow = np.all(np.abs(a - [255, 225, 77]) < 40, axis=2)
+    assert yellow.any()  # the selected camera is drawn in the selection colour
+
+
+@pytest.mark.gui
+def test_settings_panel_defaults_tooltips_and_round_trip(themed_app):
+    from app.settings_panel import SettingsPanel
+
+    s = SettingsPanel()
+    o = s.options()
+    d = PipelineOptions()
+    assert o.method == d.method and o.bundle_adjustment == d.bundle_adjustment and o.seed == d.seed
+    assert o.frontend.pairing == d.frontend.pairing and o.frontend.overlap == d.frontend.overlap
+    assert o.solver.cover == d.solver.cover
+    for w in s.widgets():
+        assert w.toolTip().strip(), f"{type(w).__name__} has no tooltip"
+    want = replace(d, method="r4", focal=650.0, bundle_adjustment=False, seed=4,
+                   frontend=replace(d.frontend, pairing="exhaustive", overlap=4, threads=2),
+                   solver=replace(d.solver, seed=4, cover=replace(d.solver.cover, angle_cos_threshold=0.99,
+                                                                  epipole_threshold=0.05)))
+    s.set_options(want)
+    assert s.options() == want
+    s.calibration.setCurrentIndex(s.calibration.findData("none"))
+    assert s.options().uncalibrated and s.options().focal is None
+    assert "≈ 8.1°" in s.angle_deg.text()

@@ -1,0 +1,120 @@
+"""The main window on real data: a full run in worker threads, non-empty views, a live window.
+
+Screenshots of each view go to the test's temporary folder and must not be
+blank (pixel variance), not merely exist.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+
+from app_helpers import REPO, pixel_std
+
+pytestmark = pytest.mark.gui
+
+BLANK_STD = 4.0  # a one-colour canvas has std ~0; a drawn graph or scene is far above this
+
+
+def test_full_run_uses_worker_threads(finished):
+    rec = finished.last_record
+    main = threading.main_thread().ident
+    for stage in ("features", "matching", "cover", "averaging", "recovery", "bundle_adjustment"):
+        assert stage in rec.thread_ids, f"stage {stage} never ran"
+        assert rec.thread_ids[stage] != main, f"stage {stage} ran on the GUI thread"
+    r = finished.result
+    assert r is not None and r.method == "vc"
+    assert r.models[0].n_registered == 6
+    assert finished.run_outcome == "done"
+    for row in finished.progress_panel.rows.values():
+        assert row.state == "done"
+
+
+def test_views_are_not_empty(finished, tmp_path):
+    g, c, s = finished.graph_view, finished.cover_view, finished.scene_view
+    graph = finished.result.inputs.graph
+    assert g.n_nodes == graph.n_images == 6
+    assert g.n_edges == len(graph.pairs) > 0
+    assert c.n_nodes == len(finished.result.cover.triplets) > 0
+    assert len(c.virtual_nodes) == finished.result.averaged.virtual.n > 0
+    assert s.n_cameras == 6 and s.n_points > 100
+    for name in ("graph", "cover", "scene"):
+        img = finished.grab_view(name)
+        path = tmp_path / f"{name}.png"
+        assert img.save(str(path)) and path.stat().st_size > 1000
+        assert pixel_std(img) > BLANK_STD, f"the {name} view looks blank"
+    # the 3D canvas alone (its GL framebuffer), not only the panel around it
+    assert pixel_std(s.screenshot_image()) > BLANK_STD
+    win = finished.grab_window()
+    assert win.save(str(tmp_path / "window.png"))
+    assert pixel_std(win) > BLANK_STD
+
+
+def test_window_stays_responsive_during_every_stage(finished):
+    p = finished.probe
+    print("longest GUI-thread gap per stage:", {k: round(v, 3) for k, v in p.gaps.items()})
+    for stage in ("features", "matching", "cover", "averaging", "recovery", "bundle_adjustment"):
+        if stage in p.gaps:  # very short stages may finish between two heartbeats
+            assert p.gaps[stage] < 0.4, f"the GUI thread was blocked {p.gaps[stage]:.2f} s during {stage}"
+    assert {"features", "bundle_adjustment"} <= set(p.stages), p.stages
+    for stage, std in p.repaints.items():
+        assert std > BLANK_STD, f"no repaint after a resize during {stage}"
+
+
+def test_log_panel_shows_core_lines_and_highlights_warnings(finished):
+    text = finished.log_panel.plain_text()
+    assert "cover: method vc" in text and "bundle adjustment" in text
+    # core warns that calib.txt is not an image: a highlighted warning line
+    assert finished.log_panel.n_warnings >= 1
+    assert "WARN" in text and "calib.txt" in text
+
+
+def test_maximise_each_view(finished, qtbot):
+    for name, view in finished.views.items():
+        view.panel.max_button.click()
+        assert view.isVisible()
+        assert all(not v.isVisible() for k, v in finished.views.items() if k != name)
+        view.panel.max_button.click()
+        assert all(v.isVisible() for v in finished.views.values())
+
+
+def test_headless_screenshot_command(finished, sample6, tmp_path):
+    """`linea FOLDER --run --screenshot OUT.png --exit` exits 0 and writes a non-blank PNG.
+
+    It shares the session's feature cache, so it does not match the images again.
+    """
+    from PySide6.QtGui import QImage
+
+    out = tmp_path / "window.png"
+    three_d = tmp_path / "scene.png"
+    insp = tmp_path / "inspector.png"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "app.entry", str(sample6), "--run", "--method", "vc", "--screenshot", str(out),
+           "--screenshot-3d", str(three_d), "--screenshot-inspector", str(insp), "--size", "1400x900", "--exit"]
+    p = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr[-3000:]
+    for f in (out, three_d, insp):
+        img = QImage(str(f))
+        assert not img.isNull(), f
+        assert pixel_std(img) > BLANK_STD, f
+    assert QImage(str(out)).width() == 1400
+
+
+def test_headless_failure_exits_nonzero(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    p = subprocess.run([sys.executable, "-m", "app.entry", str(empty), "--run", "--exit"], cwd=REPO,
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2
+    assert "empty" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_timings_are_reported(finished):
+    t = finished.result.timings
+    assert all(np.isfinite(t[k]) for k in ("features", "matching", "cover", "averaging", "recovery",
+                                           "bundle_adjustment", "total"))

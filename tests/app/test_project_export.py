@@ -1,0 +1,94 @@
+"""Projects reopen on their last result without recomputing; exports write files COLMAP and others read."""
+
+from __future__ import annotations
+
+import json
+import pickle
+import time
+from dataclasses import replace
+
+import pytest
+from PySide6.QtGui import QImage
+
+from app import project as projects
+from app.staging import first_stage_to_run
+from app_helpers import make_window, pixel_std, wait_until
+
+pytestmark = pytest.mark.gui
+
+
+def test_save_and_reopen_shows_the_last_result_without_recomputing(finished, tmp_path):
+    folder = tmp_path / "proj"
+    assert finished.save_project_as(folder)
+    for name in (projects.PROJECT_FILE, projects.RESULT_FILE, "database.db", "database.db.linea.json"):
+        assert (folder / name).is_file(), name
+    w = make_window()
+    try:
+        t0 = time.perf_counter()
+        assert w.open_path(folder)
+        assert time.perf_counter() - t0 < 10
+        assert w.last_record is None and not w.is_running()  # nothing ran
+        r = w.result
+        assert r is not None and r.method == "vc"
+        assert w.graph_view.n_nodes == finished.graph_view.n_nodes
+        assert w.cover_view.n_nodes == finished.cover_view.n_nodes
+        assert w.scene_view.n_cameras == finished.scene_view.n_cameras
+        assert w.input_path == finished.input_path
+        assert w.settings.options().method == "vc"
+        assert w.project_dir == folder.resolve() and w.work_dir == folder.resolve()
+        assert all(row.state == "done" for row in w.progress_panel.rows.values())
+        # a rerun after changing a collinearity threshold starts at the cover: no matching again
+        o = w.settings.options()
+        o2 = replace(o, solver=replace(o.solver, cover=replace(o.solver.cover, angle_cos_threshold=0.99)))
+        assert first_stage_to_run(r, w.result_path, w.input_path, o2) == "cover"
+        assert pixel_std(w.grab_view("cover")) > 4
+    finally:
+        w.close()
+
+
+def test_project_from_another_format_keeps_the_settings(themed_app, finished, tmp_path):
+    folder = tmp_path / "old"
+    projects.save_project(folder, finished.input_path, finished.result.options, finished.result)
+    with open(folder / projects.RESULT_FILE, "rb") as f:
+        data = pickle.load(f)
+    data["format"] = 99
+    with open(folder / projects.RESULT_FILE, "wb") as f:
+        pickle.dump(data, f)
+    meta = json.loads((folder / projects.PROJECT_FILE).read_text())
+    meta["settings"]["frobnicate"] = 3
+    (folder / projects.PROJECT_FILE).write_text(json.dumps(meta))
+    w = make_window()
+    try:
+        assert w.open_path(folder)
+        assert w.result is None and w.settings.options().method == "vc"
+        assert wait_until(lambda: w.message_boxes, 3)
+        text = w.message_boxes[-1].text()
+        assert "format 99" in text and "frobnicate" in text
+        w.message_boxes[-1].done(0)
+    finally:
+        w.close()
+
+
+def test_export_colmap_ply_full_and_pngs(finished, tmp_path):
+    import pycolmap
+
+    w = finished
+    assert w.export_colmap(str(tmp_path / "colmap"))
+    rec = pycolmap.Reconstruction(str(tmp_path / "colmap"))
+    assert rec.num_reg_images() == 6 and rec.num_points3D() > 100
+    assert w.export_ply(str(tmp_path / "points.ply"))
+    head = (tmp_path / "points.ply").read_bytes()[:300].decode("ascii", "replace")
+    n = sum(len(m.points) for m in w.result.models)
+    assert head.startswith("ply") and f"element vertex {n}" in head
+    assert w.export_all(str(tmp_path / "out"))
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["method"] == "vc" and report["n_registered"] == 6
+    assert (tmp_path / "out" / "database.db").is_file()  # the cache travels with the output
+    pngs = w.export_pngs(str(tmp_path / "png"))
+    assert [p.name for p in pngs] == ["window.png", "graph.png", "cover.png", "scene.png"]
+    for p in pngs:
+        assert pixel_std(QImage(str(p))) > 4, p
+    # exports never overwrite: a non-empty folder is refused with a message
+    assert not w.export_colmap(str(tmp_path / "colmap"))
+    assert "not empty" in w.message_boxes[-1].text()
+    w.message_boxes[-1].done(0)
