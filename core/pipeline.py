@@ -158,8 +158,11 @@ def input_kind(path: Path) -> str:
     raise InputError(f"{path}: not an image folder, a COLMAP database (.db) or a track file (.mat)")
 
 
+CALIBRATION_FILES = ("calib.txt", "K.txt", "cameras.txt", "cameras.bin")
+
+
 def resolve_intrinsics(options: PipelineOptions, names, paths, sizes) -> tuple[np.ndarray | None, str]:
-    """K per image and where it came from: file, focal, EXIF, or none (uncalibrated)."""
+    """K per image and where it came from: file, focal, a calibration file beside the images, EXIF, or none."""
     from .io.calibration import K_from_focal, read_calibration
 
     given = [options.calibration is not None, options.focal is not None, options.uncalibrated]
@@ -175,6 +178,10 @@ def resolve_intrinsics(options: PipelineOptions, names, paths, sizes) -> tuple[n
             raise InputError(f"--focal must be a positive number of pixels, got {options.focal}")
         return K_from_focal(float(options.focal), sizes), f"--focal {options.focal:g} px"
     if paths is not None:
+        folder = Path(paths[0]).parent
+        for name in CALIBRATION_FILES:  # a calibration shipped with the images, as KITTI does
+            if (folder / name).is_file():
+                return read_calibration(folder / name, n, sizes), f"file {folder / name} (found beside the images)"
         from .io.exif import intrinsics_from_exif
 
         K = intrinsics_from_exif(paths, sizes)

@@ -81,11 +81,18 @@ class Scene:
     def P(self) -> np.ndarray:
         return projection_from_pose(self.K, self.R, self.C)
 
-    def project(self) -> np.ndarray:
-        """(n, N, 2) exact pixel projections of every point in every camera."""
-        Xh = np.concatenate([self.points, np.ones((len(self.points), 1))], axis=1)
-        x = np.einsum("cij,nj->cni", self.P, Xh)
+    def project(self, cameras=None, points=None) -> np.ndarray:
+        """Exact pixel projections (cameras, points, 2); all of each by default."""
+        P = self.P if cameras is None else self.P[cameras]
+        X = self.points if points is None else self.points[points]
+        Xh = np.concatenate([X, np.ones((len(X), 1))], axis=1)
+        x = np.einsum("cij,nj->cni", P, Xh)
         return x[..., :2] / x[..., 2:]
+
+    def project_visible(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """The points camera c sees and their exact pixel positions."""
+        idx = np.flatnonzero(self.visible[c])
+        return idx, self.project([c], idx)[0]
 
     def depths(self) -> np.ndarray:
         """(n, N) depth of every point in every camera."""
@@ -183,12 +190,16 @@ def make_scene(o: SceneOptions) -> Scene:
     K = np.repeat(K1[None], n, axis=0)
     sizes = np.repeat(np.array(size, float)[None], n, axis=0)
     scene = Scene(K, R, C, pts, sizes, np.zeros((n, len(pts)), bool), o)
-    x = scene.project()
-    d = scene.depths()
-    inside = (x[..., 0] >= 0) & (x[..., 0] < sizes[:, None, 0]) & (x[..., 1] >= 0) & (x[..., 1] < sizes[:, None, 1])
     # the mixed run only sees 22 m ahead, so its start does not see the plaza
     far = min(o.max_depth, 22.0) if o.layout == "mixed" else o.max_depth if street else np.inf
-    scene.visible = inside & (d > 0.5) & (d < far)
+    chunk = max(1, int(2e7 // max(len(pts), 1)))  # bounded memory for thousands of cameras
+    for c0 in range(0, n, chunk):
+        cams = np.arange(c0, min(n, c0 + chunk))
+        x = scene.project(cams)
+        d = np.einsum("cj,cnj->cn", R[cams, 2], pts[None] - C[cams, None])
+        sz = sizes[cams, None]
+        inside = (x[..., 0] >= 0) & (x[..., 0] < sz[..., 0]) & (x[..., 1] >= 0) & (x[..., 1] < sz[..., 1])
+        scene.visible[cams] = inside & (d > 0.5) & (d < far)
     return scene
 
 
@@ -236,16 +247,18 @@ def measure(scene: Scene, m: MeasureOptions = MeasureOptions()) -> ViewGraph:
 
     rng = np.random.default_rng(m.seed + 7919 * scene.options.seed)
     n = scene.n_cameras
-    x_true = scene.project()
+    from scipy.sparse import csr_matrix
+
     vis = scene.visible
     # keypoints: each visible point, with Gaussian noise; kp_of[c, p] is its index in image c
-    kp_of = -np.ones(vis.shape, dtype=int)
+    kp_of = -np.ones(vis.shape, dtype=np.int32)
     keypoints = []
     for c in range(n):
-        idx = np.flatnonzero(vis[c])
+        idx, x = scene.project_visible(c)
         kp_of[c, idx] = np.arange(len(idx))
-        keypoints.append(x_true[c, idx] + rng.normal(scale=m.noise_px, size=(len(idx), 2)) if m.noise_px > 0 else x_true[c, idx].copy())
-    common = vis.astype(np.int32) @ vis.T.astype(np.int32)
+        keypoints.append(x + rng.normal(scale=m.noise_px, size=(len(idx), 2)) if m.noise_px > 0 else x)
+    V = csr_matrix(vis.astype(np.int32))
+    common = (V @ V.T).toarray()
     ii, jj = np.nonzero(np.triu(common >= m.min_common, 1))
     if m.max_pairs_per_image is not None:
         ii, jj = _strongest_pairs(ii, jj, common, m.max_pairs_per_image)

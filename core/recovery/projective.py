@@ -236,7 +236,7 @@ def refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc, iterations: int
 
     c = cost(r)
     if L == 1:  # a position along the line: a coarse search in log scale first, robust to a bad start
-        for factor in np.exp(np.linspace(-3.0, 3.0, 25)):
+        for factor in np.exp(np.linspace(-3.0, 3.0, 13)):
             cand = theta * factor
             r_new = residuals(cand)
             c_new = cost(r_new)

@@ -219,8 +219,8 @@ def _joint_centres(cams, ids, Rot, scale, shift, local, init, weights, tri_of, r
     of accumulating it along the tree's paths, and Cauchy reweighting keeps
     a bad triplet from pulling its cameras.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.linalg import lsqr
+    from scipy.sparse import coo_matrix, diags
+    from scipy.sparse.linalg import splu
 
     trip, tpos = np.unique(tri_of, return_inverse=True)
     m, n_c, k = len(trip), len(ids), len(cams)
@@ -247,8 +247,15 @@ def _joint_centres(cams, ids, Rot, scale, shift, local, init, weights, tri_of, r
     x = np.concatenate([init.ravel(), s_t[free], u_t[free].ravel()])
     w = np.maximum(weights, 0.05)
     for _ in range(rounds):
-        W = np.repeat(np.sqrt(w), 3)
-        x = lsqr(A.multiply(W[:, None]).tocsr(), b * W, x0=x, atol=1e-14, btol=1e-14, iter_lim=10000)[0]
+        # sparse normal equations, solved directly: along a sequence the system is a long
+        # chain whose condition number grows with its length, which iterative solvers dislike
+        # (plus two steps of iterative refinement on the original rows, for full accuracy)
+        W3 = np.repeat(w, 3)
+        N = (A.T @ diags(W3) @ A).tocsc()
+        N = N + diags(np.full(N.shape[0], 1e-13 * max(N.diagonal().max(), 1e-300)))
+        lu = splu(N)
+        for _ in range(3):
+            x = x + lu.solve(A.T @ (W3 * (b - A @ x)))
         e = np.linalg.norm((A @ x - b).reshape(k, 3), axis=1)
         sigma = max(1.4826 * float(np.median(e)), 1e-300)
         w = 1.0 / (1.0 + (e / (3.0 * sigma)) ** 2)
