@@ -54,6 +54,10 @@ class CoverOptions:
     bad_error_factor: float = 3.0
     max_error: float = 0.02
     min_inliers: int = 15  # pairs with fewer verified matches take part in no triplet
+    # A pair whose tensor disagrees with the others in (the median of) its triplets is an outlier
+    # tensor (a wrong two-view model) and is dropped, when its score exceeds bad_error_factor x
+    # the median pair score and this absolute floor.
+    pair_max_inconsistency: float = 0.02
     full_cover_max_edges: int = 20000  # above this, the full cover is a wider tree union
     sequence_order: bool = True  # images may be a sequence in their given order: add its consecutive triplets
 
@@ -75,6 +79,8 @@ class TripletCover:
     candidate_edges: np.ndarray  # (E, 2) the union of spanning trees
     options: CoverOptions = field(default_factory=CoverOptions)
     decision: dict = field(default_factory=dict)  # method auto: what it picked and why
+    pair_score: np.ndarray | None = None  # (P,) median inconsistency of the triplets each pair is in
+    pair_kept: np.ndarray | None = None  # (P,) False: too weak, or an outlier tensor among its triplets
 
     @property
     def kept_triplets(self) -> np.ndarray:
@@ -173,6 +179,40 @@ def measure_triplets(graph: ViewGraph, triplets: np.ndarray, options: CoverOptio
     return ratio, cos, collinear
 
 
+def screen_pairs(blocks: PairBlocks, pairs: np.ndarray, n: int, options: CoverOptions) -> np.ndarray:
+    """Per pair, the median inconsistency of the triangles it belongs to (NaN: fewer than 2).
+
+    Inconsistency is the spectral energy of a triplet matrix beyond rank 6,
+    which is zero for any consistent triplet, collinear ones included. A
+    wrong tensor spoils every triangle it is in, while a good one sits in
+    consistent triangles with other good ones: the median over a pair's
+    triangles tells the two apart without knowing the cameras.
+    """
+    from ..averaging.nview import triplet_consistency
+
+    score = np.full(len(blocks.pairs), np.nan)
+    if len(pairs) == 0:
+        return score
+    sub = blocks.pairs[pairs]
+    if len(pairs) > options.full_cover_max_edges:
+        w = np.ones(len(pairs))
+        sub = sub[spanning_tree_union(sub, w, n, 3 * max(options.n_trees_e, options.n_trees_f))]
+    tri = triangles(sub, n)
+    if len(tri) == 0:
+        return score
+    tp = blocks.triplet_pair_index(tri)
+    c = triplet_consistency(blocks.triplet_matrices(tri), 6)
+    p = tp.ravel()
+    v = np.repeat(c, 3)
+    order = np.lexsort((v, p))
+    p, v = p[order], v[order]
+    ids, start, count = np.unique(p, return_index=True, return_counts=True)
+    med = 0.5 * (v[start + (count - 1) // 2] + v[start + count // 2])
+    ok = count >= 2
+    score[ids[ok]] = med[ok]
+    return score
+
+
 def triplet_errors(blocks: PairBlocks, triplets: np.ndarray, method: str, iterations: int) -> np.ndarray:
     """Error score of each triplet alone: how far its tensors are from a consistent triplet.
 
@@ -198,17 +238,21 @@ def triplet_errors(blocks: PairBlocks, triplets: np.ndarray, method: str, iterat
 # cover construction
 
 
-def _connect(kept: np.ndarray, allowed: np.ndarray, adj, triplets: np.ndarray, n: int, reason: list[str]) -> np.ndarray:
+def _connect(kept: np.ndarray, allowed: np.ndarray, adj, triplets: np.ndarray, n: int, reason: list[str],
+             cost: np.ndarray | None = None) -> np.ndarray:
     """Join the kept triplets' components (and uncovered cameras) by shortest paths through `allowed`.
 
-    Each round grows the largest component along the shortest path (in
-    triplet-graph hops) to the nearest other component or to a triplet that
-    covers a camera nothing covers yet. Components that no path reaches stay
-    apart: they become separate models.
+    Each round grows the largest component along the cheapest path to the
+    nearest other component or to a triplet that covers a camera nothing
+    covers yet; entering a triplet costs `cost` (default 1: paths in hops).
+    Components that no path reaches stay apart: they become separate models.
     """
     kept = kept.copy()
     allowed = allowed | kept
     sub = _masked(adj, allowed)
+    if cost is not None:
+        sub = sub.tocoo()
+        sub = coo_matrix((0.5 * (cost[sub.row] + cost[sub.col]), (sub.row, sub.col)), shape=sub.shape).tocsr()
     while kept.any():
         k_adj = _masked(adj, kept)
         _, lab = connected_components(k_adj, directed=False)
@@ -219,8 +263,8 @@ def _connect(kept: np.ndarray, allowed: np.ndarray, adj, triplets: np.ndarray, n
         target = (kept & ~in_main) | (allowed & ~kept & ~np.all(covered[triplets], axis=1))
         if not target.any():
             break
-        dist, pred, _ = dijkstra(sub, directed=False, indices=np.flatnonzero(in_main), unweighted=True,
-                              min_only=True, return_predecessors=True)
+        dist, pred, _ = dijkstra(sub, directed=False, indices=np.flatnonzero(in_main), unweighted=cost is None,
+                                 min_only=True, return_predecessors=True)
         reach = np.flatnonzero(target & np.isfinite(dist))
         if len(reach) == 0:
             break
@@ -282,7 +326,26 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
         raise ValueError(f"unknown method {method!r}")
     n = graph.n_images
     calibrated = graph.calibrated and method != "gpsfm"
-    strong = np.flatnonzero(graph.n_inliers >= options.min_inliers)  # a weak pair's tensor is unreliable
+    if calibrated:
+        blocks = PairBlocks(n, graph.pairs, graph.E).unit_frobenius()
+    else:  # pixel F blocks are badly scaled: score them in Hartley-normalised coordinates
+        blocks = normalise_blocks(PairBlocks(n, graph.pairs, graph.F), hartley_normalisers(graph.keypoints, graph.sizes))
+    pair_kept = graph.n_inliers >= options.min_inliers  # a weak pair's tensor is unreliable
+    pair_score = np.full(len(graph.pairs), np.nan)
+    for _ in range(10):  # worst first: once the worst tensors are gone, their neighbours' scores clear up
+        pair_score = screen_pairs(blocks, np.flatnonzero(pair_kept), n, options)
+        live = pair_kept & np.isfinite(pair_score)
+        if not live.any():
+            break
+        limit = max(options.pair_max_inconsistency, options.bad_error_factor * float(np.median(pair_score[live])))
+        over = live & (pair_score > limit)
+        # never leave an image with fewer than two pairs: its tensors are all it has
+        degree = np.bincount(graph.pairs[pair_kept].ravel(), minlength=n)
+        over &= (degree[graph.pairs[:, 0]] > 2) & (degree[graph.pairs[:, 1]] > 2)
+        if not over.any():
+            break
+        pair_kept &= ~(over & (pair_score >= 0.5 * pair_score[over].max()))
+    strong = np.flatnonzero(pair_kept)
     pairs = graph.pairs[strong]
     w = 1.0 / np.maximum(graph.n_inliers[strong], 1)
     k = options.n_trees_e if calibrated else options.n_trees_f
@@ -339,7 +402,10 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
         for v in np.flatnonzero(kept):
             reason[v] = ("kept: candidate (triangle of the spanning-tree union)" if in_cand[v]
                          else "kept: consecutive triplet of the sequence")
-    kept = _connect(kept, allowed, adj, allt, n, reason)
+    # in a sequence, joining through a wide triplet such as (0, 11, 16) fixes its cameras through
+    # extreme baseline ratios: paths prefer triplets of nearby images
+    span_cost = (1.0 + (allt[:, 2] - allt[:, 0] - 2)) if options.sequence_order else None
+    kept = _connect(kept, allowed, adj, allt, n, reason, span_cost)
     if method in ("gpsfm", "gesfm") and kept.any():
         k_adj = _masked(adj, kept)
         _, lab = connected_components(k_adj, directed=False)
@@ -350,10 +416,6 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
     # error scores for the cover's triplets only: the full cover can be far larger
     if progress:
         progress(0.5, "triplet error scores")
-    if calibrated:
-        blocks = PairBlocks(n, graph.pairs, graph.E).unit_frobenius()
-    else:  # pixel F blocks are badly scaled: score them in Hartley-normalised coordinates
-        blocks = normalise_blocks(PairBlocks(n, graph.pairs, graph.F), hartley_normalisers(graph.keypoints, graph.sizes))
     error = np.full(len(allt), np.nan)
     error[kept] = triplet_errors(blocks, allt[kept], avg_method, options.error_iterations)
     if options.prune != "none" and method != "r4":
@@ -369,7 +431,7 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
             reason[v] = why.format(error[v])
         kept = kept2
     return TripletCover(n, method, allt, source, ratio, cos, collinear, error, kept, reason,
-                        graph.pairs[cand_edges], options)
+                        graph.pairs[cand_edges], options, pair_score=pair_score, pair_kept=pair_kept)
 
 
 def _empty(graph, method, options, edges) -> TripletCover:
