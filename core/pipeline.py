@@ -235,12 +235,30 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
         graph, tracks = read_tracks_mat(path)
         source = "none (track files are uncalibrated)"
         timings = {"features": 0.0, "matching": time.perf_counter() - t0}
-        return Inputs(kind, path, graph, tracks, source, None, timings)
+        return Inputs(kind, path, graph, tracks, source, None, timings)  # curated tracks: no baseline screening
     _check(cancel)
     if len(graph.pairs) == 0:
         raise ReconstructionError(f"{path}: no image pair could be matched and verified (no overlap?)")
+    graph = screen_baselines(graph, options.frontend.threshold_px)
     tracks = build_tracks(graph)
     return Inputs(kind, path, graph, tracks, source, images_dir, timings)
+
+
+def screen_baselines(graph: ViewGraph, threshold_px: float = 1.0) -> ViewGraph:
+    """Drop pairs without a baseline (pure rotation, a camera standing still); refuse when all are."""
+    from .graph.baseline import drop_pairs, no_baseline_pairs
+
+    bad, why = no_baseline_pairs(graph, threshold_px)
+    graph.info["no_baseline_pairs"] = [[graph.names[i], graph.names[j]] for i, j in graph.pairs[bad]]
+    graph.info["baseline_measure"] = why["measure"]
+    if bad.all():
+        raise ReconstructionError("the cameras did not move between any two images (pure rotation or a stationary "
+                                  "camera): there is no baseline to reconstruct 3D structure from")
+    if bad.any():
+        log.warning("%d image pair(s) have no baseline (pure rotation or a camera standing still) and are left out",
+                    int(bad.sum()))
+        graph = drop_pairs(graph, bad)
+    return graph
 
 
 def _database_images(path: Path):
