@@ -8,7 +8,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 SAMPLE = REPO / "resources" / "samples" / "kitti06"
@@ -66,6 +65,8 @@ class RunProbe:
         self.gaps: dict[str, float] = {}
         self.repaints: dict[str, float] = {}
         self.stages: list[str] = []
+        self.status_texts: list[str] = []  # what the status bar said while running
+        self.etas: dict[str, str] = {}  # a stage's detail text seen while it ran (its ETA)
         self._last = time.perf_counter()
         self.timer = QTimer(interval=20)
         self.timer.timeout.connect(self._beat)
@@ -76,6 +77,12 @@ class RunProbe:
         stage = self.window.progress_panel.running_stage() if self.window.is_running() else None
         if stage is not None:
             self.gaps[stage] = max(self.gaps.get(stage, 0.0), now - self._last)
+            text = self.window.stage_label.text()
+            if text not in self.status_texts:
+                self.status_texts.append(text)
+            detail = self.window.progress_panel.eta_text(stage)
+            if "ETA" in detail:
+                self.etas[stage] = detail
             if stage not in self.stages:
                 self.stages.append(stage)
                 w, h = self.window.width(), self.window.height()

@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+import shiboken6
 
 from app_helpers import copy_sample, make_window, wait_until
 
@@ -92,7 +93,8 @@ def test_cancel_terminates_the_bundle_adjustment_process(own_window):
     t0 = time.perf_counter()
     w.cancel()
     assert not w.is_running() and time.perf_counter() - t0 < 1.0
-    assert wait_until(thread.isFinished, 3.0)
+    # a finished thread is deleted (deleteLater), so a dead wrapper also means finished
+    assert wait_until(lambda: not shiboken6.isValid(thread) or thread.isFinished(), 3.0)
     assert time.perf_counter() - t0 < 1.5
     assert _children_gone(2.0), "the BA process still runs"
     assert w.result is old

@@ -66,6 +66,36 @@ def test_window_stays_responsive_during_every_stage(finished):
         assert std > BLANK_STD, f"no repaint after a resize during {stage}"
 
 
+def test_stage_name_in_status_bar_and_eta_per_stage(finished):
+    p = finished.probe
+    joined = " | ".join(p.status_texts)
+    assert "Features" in joined and "Matching" in joined and "Bundle adjustment" in joined
+    assert "ETA" in joined
+    assert "features" in p.etas or "matching" in p.etas  # long stages show an ETA while they run
+    assert any(ch.isdigit() for ch in "".join(p.etas.values()))
+
+
+def test_progress_panel_eta_and_outcomes(themed_app):
+    import time
+
+    from app.progress_panel import ProgressPanel
+
+    panel = ProgressPanel()
+    panel.start_run()
+    panel.stage_started("matching")
+    panel.rows["matching"].t0 = time.perf_counter() - 10.0  # ten seconds in, half done
+    panel.progress("matching", 0.5, "matching 10/20")
+    assert panel.eta_text("matching") == "ETA 10.0 s"
+    panel.stage_started("averaging")
+    panel.rows["averaging"].t0 = time.perf_counter() - 1.0
+    panel.progress("averaging", 0.25, "ADMM iteration 250")
+    assert panel.eta_text("averaging").startswith("≤ ETA")  # iterations against the cap: an upper bound
+    panel.stage_finished("matching", 12.3, "95 verified pairs of 105")
+    assert panel.rows["matching"].state == "done" and panel.eta_text("matching") == "12.3 s"
+    panel.end_run("cancelled")
+    assert panel.rows["averaging"].state == "cancelled" and panel.eta_text("averaging") == "cancelled"
+
+
 def test_log_panel_shows_core_lines_and_highlights_warnings(finished):
     text = finished.log_panel.plain_text()
     assert "cover: method vc" in text and "bundle adjustment" in text

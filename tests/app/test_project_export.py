@@ -19,7 +19,9 @@ pytestmark = pytest.mark.gui
 
 def test_save_and_reopen_shows_the_last_result_without_recomputing(finished, tmp_path):
     folder = tmp_path / "proj"
+    saved = (finished.project_dir, finished.work_dir)
     assert finished.save_project_as(folder)
+    finished.project_dir, finished.work_dir = saved
     for name in (projects.PROJECT_FILE, projects.RESULT_FILE, "database.db", "database.db.linea.json"):
         assert (folder / name).is_file(), name
     w = make_window()
@@ -92,3 +94,29 @@ def test_export_colmap_ply_full_and_pngs(finished, tmp_path):
     assert not w.export_colmap(str(tmp_path / "colmap"))
     assert "not empty" in w.message_boxes[-1].text()
     w.message_boxes[-1].done(0)
+
+
+def test_menu_actions_reach_their_dialogs(finished, tmp_path):
+    """The File menu's actions (as triggered by a click) open their dialog and act on its answer."""
+    from unittest import mock
+
+    from PySide6.QtWidgets import QFileDialog
+
+    w = finished
+    saved = (w.project_dir, w.work_dir)
+    out = tmp_path / "menu-png"
+    with mock.patch.object(QFileDialog, "getExistingDirectory", return_value=str(out)):
+        w.act_export_png.trigger()
+    assert sorted(p.name for p in out.iterdir()) == ["cover.png", "graph.png", "scene.png", "window.png"]
+    proj = tmp_path / "menu-project"
+    with mock.patch.object(QFileDialog, "getExistingDirectory", return_value=str(proj)):
+        w.act_save_as.trigger()
+    assert projects.is_project(proj) and w.project_dir == proj.resolve()
+    with mock.patch.object(QFileDialog, "getSaveFileName", return_value=(str(tmp_path / "menu.ply"), "")):
+        w.act_export_ply.trigger()
+    assert (tmp_path / "menu.ply").stat().st_size > 1000
+    with mock.patch.object(QFileDialog, "getExistingDirectory", return_value=""):  # cancelled dialogs do nothing
+        w.act_export_colmap.trigger()
+        w.act_open_folder.trigger()
+    assert w.input_path == finished.input_path and not w.message_boxes
+    w.project_dir, w.work_dir = saved  # the shared window goes back to its session folder

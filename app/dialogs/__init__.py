@@ -1,0 +1,1 @@
+"""Dialogs: the match viewer and the triplet inspector."""

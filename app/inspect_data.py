@@ -1,0 +1,329 @@
+"""What the views and dialogs show, computed from a `core.pipeline.Result`, without Qt.
+
+The views only draw; everything they display (camera roles, per-pair tensor
+residuals, a triplet's epipoles, its chosen 3-view match and why it was
+kept) comes from here, so it can be tested without a display and stays
+consistent between the graph, the cover, the 3D scene and the inspector.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.averaging.nview import PairBlocks
+from core.averaging.virtual import choose_matches
+from core.graph.collinearity import triplet_epipoles
+from core.graph.tracks import triplet_correspondences
+
+
+# ---------------------------------------------------------------------------
+# cameras
+
+
+def registered(result) -> np.ndarray:
+    n = result.inputs.graph.n_images
+    r = np.zeros(n, bool)
+    for m in result.models:
+        r |= m.registered
+    return r
+
+
+def camera_roles(result) -> list[str]:
+    """'collinear' (in a kept collinear triplet), 'normal' (registered) or 'unregistered', per image."""
+    n = result.inputs.graph.n_images
+    reg = registered(result)
+    c = result.cover
+    col = np.zeros(n, bool)
+    sel = c.kept & c.collinear
+    if sel.any():
+        col[np.unique(c.triplets[sel])] = True
+    return ["unregistered" if not reg[i] else "collinear" if col[i] else "normal" for i in range(n)]
+
+
+def model_index_of_cameras(result) -> np.ndarray:
+    """(n,) index of the model that registered each image, -1 if none."""
+    n = result.inputs.graph.n_images
+    out = -np.ones(n, int)
+    for k, m in enumerate(result.models):
+        out[m.registered & (out < 0)] = k
+    return out
+
+
+def centres(model) -> np.ndarray:
+    """(n, 3) camera centres of a model (NaN where unregistered); from P when C is absent."""
+    if model.C is not None:
+        return np.asarray(model.C, float)
+    C = np.full((model.n_images, 3), np.nan)
+    for i in np.flatnonzero(model.registered):
+        v = np.linalg.svd(model.P[i])[2][-1]
+        C[i] = v[:3] / v[3] if abs(v[3]) > 1e-12 else np.nan
+    return C
+
+
+def virtual_centres(model) -> tuple[np.ndarray, np.ndarray]:
+    """(node ids (V,), centres (V, 3)) of the virtual cameras placed in this model (calibrated only)."""
+    nodes = np.asarray(model.info.get("virtual_nodes", []), int)
+    C = np.asarray(model.info.get("virtual_centres", []), float).reshape(-1, 3)
+    if len(C) != len(nodes):
+        return np.zeros(0, int), np.zeros((0, 3))
+    return nodes, C
+
+
+def virtual_of_triplet(result) -> dict[int, int]:
+    """Cover triplet index -> virtual camera index (v, node n + v)."""
+    v = result.averaged.virtual
+    if v is None:
+        return {}
+    return {int(k): i for i, k in enumerate(v.anchor)}
+
+
+# ---------------------------------------------------------------------------
+# pairs
+
+
+def _unit(b):
+    return b / max(np.linalg.norm(b), 1e-300)
+
+
+def averaged_pairs(result) -> np.ndarray:
+    """(P,) bool: pairs of the viewing graph that some averaged triplet uses."""
+    g = result.inputs.graph
+    a = result.averaged
+    used = np.zeros(len(g.pairs), bool)
+    if len(a.triplets) == 0 or len(g.pairs) == 0:
+        return used
+    t = np.sort(a.triplets, axis=1)
+    pb = PairBlocks(g.n_images, g.pairs, np.zeros((len(g.pairs), 3, 3)))
+    for u, w in ((0, 1), (0, 2), (1, 2)):
+        real = t[:, w] < g.n_images
+        idx = pb.index(t[real, u], t[real, w])
+        used[idx[idx >= 0]] = True
+    return used
+
+
+def pair_residuals(result) -> np.ndarray:
+    """(P,) tensor residual of each pair after averaging: min over sign of ||Y/|Y| -+ F/|F|||.
+
+    NaN where no averaged triplet uses the pair (averaging left it as measured).
+    """
+    g = result.inputs.graph
+    a = result.averaged
+    out = np.full(len(g.pairs), np.nan)
+    used = averaged_pairs(result)
+    if not used.any():
+        return out
+    idx_m = a.measured.index(g.pairs[:, 0], g.pairs[:, 1])
+    idx_y = a.result.Y.index(g.pairs[:, 0], g.pairs[:, 1])
+    for p in np.flatnonzero(used & (idx_m >= 0) & (idx_y >= 0)):
+        F = _unit(a.measured.blocks[idx_m[p]])
+        Y = _unit(a.result.Y.blocks[idx_y[p]])
+        out[p] = min(np.linalg.norm(Y - F), np.linalg.norm(Y + F))
+    return out
+
+
+@dataclass
+class PairInfo:
+    pair: int
+    i: int
+    j: int
+    names: tuple[str, str]
+    n_inliers: int
+    n_putative: int | None
+    residual: float  # NaN: not averaged
+
+    def tooltip(self) -> str:
+        put = f" of {self.n_putative} putative matches" if self.n_putative is not None else ""
+        res = ("not averaged (no triplet of the cover uses this pair)" if math.isnan(self.residual)
+               else f"{self.residual:.4f} (‖Y − F̂‖ of unit tensors, after averaging)")
+        return (f"<b>{self.names[0]} — {self.names[1]}</b><br>{self.n_inliers} inliers{put}<br>"
+                f"tensor residual: {res}<br><i>click to view the matches</i>")
+
+
+def pair_info(result, p: int, residuals: np.ndarray | None = None) -> PairInfo:
+    g = result.inputs.graph
+    i, j = map(int, g.pairs[p])
+    res = pair_residuals(result) if residuals is None else residuals
+    put = None if g.putative is None else int(len(g.putative[p]))
+    return PairInfo(p, i, j, (g.names[i], g.names[j]), int(len(g.inliers[p])), put, float(res[p]))
+
+
+def pair_matches(graph, p: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel positions of pair p's inliers (xi, xj) and of its rejected putative matches (oi, oj)."""
+    i, j = graph.pairs[p]
+    inl = graph.inliers[p]
+    xi, xj = graph.keypoints[i][inl[:, 0]], graph.keypoints[j][inl[:, 1]]
+    if graph.putative is None:
+        return xi, xj, np.zeros((0, 2)), np.zeros((0, 2))
+    put = graph.putative[p]
+    key = lambda m: m[:, 0].astype(np.int64) * (1 << 32) + m[:, 1]  # noqa: E731
+    out = put[~np.isin(key(put), key(inl))] if len(put) else put
+    return xi, xj, graph.keypoints[i][out[:, 0]], graph.keypoints[j][out[:, 1]]
+
+
+# ---------------------------------------------------------------------------
+# triplets
+
+
+def triplet_averaging_residuals(result) -> np.ndarray:
+    """(m,) ||Y_k - F_hat_k|| / ||F_hat_k|| after averaging, per cover triplet; NaN if not averaged."""
+    c, a = result.cover, result.averaged
+    out = np.full(len(c.triplets), np.nan)
+    res = a.result.triplet_residual
+    if res is None or len(a.triplets) == 0 or len(c.triplets) == 0:
+        return out
+    n = max(int(a.triplets.max()), int(c.triplets.max())) + 1
+    key = lambda t: (t[:, 0].astype(np.int64) * n + t[:, 1]) * n + t[:, 2]  # noqa: E731
+    at = np.sort(a.triplets, axis=1)
+    ka, kc = key(at), key(np.sort(c.triplets, axis=1))
+    order = np.argsort(ka)
+    pos = np.minimum(np.searchsorted(ka[order], kc), len(ka) - 1)
+    hit = ka[order][pos] == kc
+    out[hit] = res[order[pos[hit]]]
+    return out
+
+
+@dataclass
+class TripletInfo:
+    """Everything the triplet inspector shows about cover triplet k."""
+
+    index: int
+    cameras: tuple[int, int, int]
+    names: tuple[str, str, str]
+    sizes: np.ndarray  # (3, 2)
+    kept: bool
+    collinear: bool
+    reason: str
+    source: str
+    calibrated: bool
+    angle_cos: float
+    angle_cos_threshold: float
+    epipole_ratio: float
+    epipole_threshold: float
+    error: float  # single-triplet ADMM score (NaN: not scored)
+    max_error: float
+    bad_error_factor: float
+    averaging_residual: float  # NaN: not averaged
+    virtual: int | None  # virtual camera index, node n + virtual
+    virtual_node: int | None
+    virtual_centre: np.ndarray | None
+    n_matches: int  # 3-view matches (tracks seen in all three images)
+    match: np.ndarray | None  # (3, 2) the chosen 3-view correspondence, pixels
+    match_track: int | None
+    match_is_virtual: bool  # the match that defines the virtual camera (else: best by the same rule)
+    epipoles: np.ndarray  # (3 images, 2 others, 3) homogeneous pixel epipoles
+    others: tuple  # per image, the two other camera positions (0, 1, 2) whose epipoles these are
+    epipolar_lines: np.ndarray | None  # (3 images, 2 others, 3) lines through the match, from the other views
+    matches: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 2)))  # a sample of 3-view matches
+
+    @property
+    def angle_deg(self) -> float:
+        return math.degrees(math.acos(min(max(abs(self.angle_cos), 0.0), 1.0)))
+
+    @property
+    def angle_threshold_deg(self) -> float:
+        return math.degrees(math.acos(min(max(self.angle_cos_threshold, 0.0), 1.0)))
+
+    @property
+    def status(self) -> str:
+        if not self.kept:
+            return "dropped"
+        return "kept, virtual camera" if self.virtual is not None else "kept"
+
+
+def triplet_info(result, k: int, sample: int = 150) -> TripletInfo:
+    g = result.inputs.graph
+    c = result.cover
+    tracks = result.inputs.tracks
+    tri = np.sort(c.triplets[k]).astype(int)
+    a, b, cc = map(int, tri)
+    pb = PairBlocks(g.n_images, g.pairs, g.F)
+    tp = pb.triplet_pair_index(tri[None])
+    e = triplet_epipoles(g.F, tp)[0]  # (3, 2, 3)
+    others = ((1, 2), (0, 2), (0, 1))
+    owner, obs = triplet_correspondences(tracks, tri[None], max_per_triplet=0, seed=result.options.solver.seed)
+    n_matches = int(len(owner))
+    vmap = virtual_of_triplet(result)
+    v = vmap.get(int(k))
+    match = track = None
+    is_virtual = False
+    if v is not None:
+        o = result.averaged.virtual.obs[v]
+        match = tracks.xy[o]
+        track = int(tracks.track[o[0]])
+        is_virtual = True
+    elif n_matches:
+        xs = np.stack([tracks.xy[obs[:, q]] for q in range(3)], 1)
+        best = choose_matches(owner, xs, g.F, tp, e[None], g.sizes[tri][None], 1)[0]
+        if best >= 0:
+            match = xs[best]
+            track = int(tracks.track[obs[best, 0]])
+    sample_xs = np.zeros((0, 3, 2))
+    if n_matches:
+        rng = np.random.default_rng(0)
+        pick = rng.choice(n_matches, min(sample, n_matches), replace=False)
+        sample_xs = np.stack([tracks.xy[obs[pick, q]] for q in range(3)], 1)
+    lines = None
+    if match is not None:
+        Fab, Fac, Fbc = g.F[tp[0, 0]], g.F[tp[0, 1]], g.F[tp[0, 2]]
+        xa, xb, xc = (np.r_[m, 1.0] for m in match)
+        lines = np.array([
+            [Fab @ xb, Fac @ xc],  # image a: from b, from c
+            [Fab.T @ xa, Fbc @ xc],  # image b: from a, from c
+            [Fac.T @ xa, Fbc.T @ xb],  # image c: from a, from b
+        ])
+    vnode = vcentre = None
+    if v is not None:
+        vnode = g.n_images + v
+        for m in result.models:
+            nodes, C = virtual_centres(m)
+            hit = np.flatnonzero(nodes == vnode)
+            if len(hit):
+                vcentre = C[hit[0]]
+    opts = c.options
+    return TripletInfo(
+        index=int(k), cameras=(a, b, cc), names=(g.names[a], g.names[b], g.names[cc]), sizes=g.sizes[tri],
+        kept=bool(c.kept[k]), collinear=bool(c.collinear[k]), reason=c.reason[k] if k < len(c.reason) else "",
+        source=c.source[k] if k < len(c.source) else "", calibrated=bool(g.calibrated),
+        angle_cos=float(c.angle_cos[k]), angle_cos_threshold=float(opts.angle_cos_threshold),
+        epipole_ratio=float(c.epipole_ratio[k]), epipole_threshold=float(opts.epipole_threshold),
+        error=float(c.error[k]), max_error=float(opts.max_error),
+        bad_error_factor=float(getattr(opts, "bad_error_factor", 0.0)),
+        averaging_residual=float(triplet_averaging_residuals(result)[k]),
+        virtual=v, virtual_node=vnode, virtual_centre=vcentre, n_matches=n_matches, match=match,
+        match_track=track, match_is_virtual=is_virtual, epipoles=e, others=others, epipolar_lines=lines,
+        matches=sample_xs)
+
+
+def triplet_adjacency(triplets: np.ndarray) -> np.ndarray:
+    """(E, 2) pairs of triplet indices that share two cameras (the edges of the cover graph)."""
+    t = np.sort(np.asarray(triplets, int).reshape(-1, 3), axis=1)
+    if len(t) < 2:
+        return np.zeros((0, 2), int)
+    n = int(t.max()) + 1
+    keys, owners = [], []
+    for u, w in ((0, 1), (0, 2), (1, 2)):
+        keys.append(t[:, u].astype(np.int64) * n + t[:, w])
+        owners.append(np.arange(len(t)))
+    key, own = np.concatenate(keys), np.concatenate(owners)
+    order = np.argsort(key, kind="stable")
+    key, own = key[order], own[order]
+    edges = set()
+    start = 0
+    for end in list(np.flatnonzero(np.diff(key)) + 1) + [len(key)]:
+        grp = own[start:end]
+        for x in range(len(grp)):
+            for y in range(x + 1, len(grp)):
+                edges.add((min(grp[x], grp[y]), max(grp[x], grp[y])))
+        start = end
+    return np.array(sorted(edges), int).reshape(-1, 2)
+
+
+def epipole_pixels(e: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Pixel position of a homogeneous epipole, and whether it is finite (not at infinity)."""
+    w = e[2]
+    if abs(w) < 1e-9 * max(np.linalg.norm(e), 1e-300):
+        return e[:2] / max(np.linalg.norm(e[:2]), 1e-300), False
+    return e[:2] / w, True

@@ -1,0 +1,949 @@
+"""Linea's main window: open, set up, run (on a worker thread), inspect the three linked views, export.
+
+Layout: settings on the left; the viewing graph, the triplet cover and the
+3D result side by side in splitters (each can be maximised); a progress bar
+per stage and the live log at the bottom; the running stage in the status
+bar. All pipeline work runs on a `PipelineThread`; this class only reacts to
+its signals, so the window repaints and resizes during every stage.
+
+`launch(argv)` is what `linea [PATH]` runs. With `--run --screenshot OUT.png
+--exit` it opens the window, runs, saves a screenshot of the whole window
+and exits 0 (non-zero on failure, with the exit codes of `linea reconstruct`):
+the scripted form used by CI and for the README screenshots, which are made with
+
+    xvfb-run -a -s "-screen 0 1600x1000x24" linea resources/samples/kitti06 --run --method vc \
+        --select 7 --screenshot resources/screenshots/main_window.png \
+        --screenshot-inspector resources/screenshots/triplet_inspector.png \
+        --screenshot-3d resources/screenshots/scene_3d.png --exit
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from PySide6.QtCore import QEventLoop, Qt, QTimer, Signal
+from PySide6.QtGui import QAction, QImage, QKeySequence
+from PySide6.QtWidgets import (QApplication, QDockWidget, QFileDialog, QLabel, QMainWindow, QMessageBox, QSizePolicy,
+                               QSplitter,
+                               QToolButton, QVBoxLayout, QWidget)
+
+from core import __version__
+from core.errors import InputError
+from core.pipeline import CACHE_FILES, IMAGE_SUFFIXES, PipelineOptions
+
+from . import project as projects
+from . import style
+from .icons import qicon
+from .log_panel import LogPanel
+from .progress_panel import ProgressPanel, format_seconds
+from .selection import Selection
+from .settings_panel import SettingsPanel
+from .staging import LABELS, first_stage_to_run
+from .workers import PipelineThread, RunRequest, preload
+
+log = logging.getLogger("app")
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO / "resources" / "samples" / "kitti06"
+EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_RECONSTRUCTION, EXIT_CANCELLED = 0, 1, 2, 3, 130
+INPUT_FILE_SUFFIXES = (".db", ".mat")
+
+
+class MainWindow(QMainWindow):
+    """The application window. `headless=True` reports errors on stderr instead of message boxes."""
+
+    run_finished = Signal(str)  # "done" | "cancelled" | "failed": for scripts and tests
+
+    def __init__(self, headless: bool = False, ba_in_subprocess: bool = True):
+        super().__init__()
+        self.headless = headless
+        self.ba_in_subprocess = ba_in_subprocess
+        self.setWindowTitle("Linea")
+        self.setWindowIcon(qicon("app"))
+        self.setAcceptDrops(True)
+        self.resize(1600, 1000)
+
+        self.selection = Selection(self)
+        self.input_path: Path | None = None
+        self.project_dir: Path | None = None
+        self.work_dir: Path | None = None
+        self.result = None
+        self.result_path: Path | None = None
+        self.thread: PipelineThread | None = None
+        self.zombies: list[PipelineThread] = []
+        self._queued: RunRequest | None = None
+        self.last_error: tuple[str, str] | None = None
+        self.message_boxes: list[QMessageBox] = []
+        self.run_outcome = ""
+        self.last_record = None
+
+        from .views.cover_view import CoverView
+        from .views.graph_view import GraphView
+        from .views.scene_view import SceneView
+
+        self.graph_view = GraphView(self.selection)
+        self.cover_view = CoverView(self.selection)
+        self.scene_view = SceneView(self.selection)
+        self.views = {"graph": self.graph_view, "cover": self.cover_view, "scene": self.scene_view}
+        self.splitter = QSplitter(Qt.Horizontal)
+        self.splitter.setChildrenCollapsible(False)
+        self.splitter.setHandleWidth(3)
+        for v in self.views.values():
+            self.splitter.addWidget(v)
+        self.splitter.setStretchFactor(0, 10)
+        self.splitter.setStretchFactor(1, 10)
+        self.splitter.setStretchFactor(2, 13)
+        for name, v in self.views.items():
+            v.panel.maximise_toggled.connect(lambda on, name=name: self.maximise_view(name if on else None))
+        self.graph_view.pair_clicked.connect(self.open_match_viewer)
+        self.cover_view.triplet_clicked.connect(self.open_inspector)
+        self.selection.changed.connect(self._selection_status)
+        self.setCentralWidget(self.splitter)
+
+        self.settings = SettingsPanel()
+        self.settings.changed.connect(self._settings_changed)
+        dock = QDockWidget("Settings", self)
+        dock.setObjectName("settingsDock")
+        dock.setWidget(self.settings)
+        dock.setFeatures(QDockWidget.DockWidgetMovable | QDockWidget.DockWidgetClosable)
+        dock.setMinimumWidth(275)
+        self.addDockWidget(Qt.LeftDockWidgetArea, dock)
+        self.settings_dock = dock
+
+        self.progress_panel = ProgressPanel()
+        self.log_panel = LogPanel()
+        self.log_handler = self.log_panel.install()
+        bottom = QWidget()
+        bl = QVBoxLayout(bottom)
+        bl.setContentsMargins(0, 0, 0, 0)
+        bl.setSpacing(0)
+        bl.addWidget(self.progress_panel)
+        bl.addWidget(self.log_panel, 1)
+        dock = QDockWidget("Progress and log", self)
+        dock.setObjectName("logDock")
+        dock.setWidget(bottom)
+        dock.setFeatures(QDockWidget.DockWidgetMovable | QDockWidget.DockWidgetClosable)
+        self.addDockWidget(Qt.BottomDockWidgetArea, dock)
+        self.resizeDocks([dock], [200], Qt.Vertical)
+        self.log_dock = dock
+
+        self.stage_label = QLabel("Ready")
+        self.stage_label.setObjectName("stageName")
+        self.input_label = QLabel("")
+        self.input_label.setObjectName("muted")
+        self.statusBar().addWidget(self.stage_label)
+        self.statusBar().addPermanentWidget(self.input_label)
+        self._status_timer = QTimer(self, interval=250)
+        self._status_timer.timeout.connect(self._update_stage_status)
+
+        self.match_viewer = None
+        self.inspector = None
+        preload()
+        self._make_actions()
+        self._set_running(False)
+        self._update_title()
+        log.info("Linea %s ready. Open an image folder, a COLMAP database, a track file or a project.", __version__)
+
+    # ------------------------------------------------------------------ actions, menus, toolbar
+    def _make_actions(self):
+        def act(text, slot, shortcut=None, icon=None, tip=""):
+            a = QAction(text, self)
+            if icon:
+                a.setIcon(qicon(icon))
+            if shortcut:
+                a.setShortcut(QKeySequence(shortcut))
+            a.setToolTip(tip or text)
+            a.setStatusTip(tip or text)
+            a.triggered.connect(lambda *_: slot())  # not slot(checked): several slots take optional arguments
+            return a
+
+        self.act_open_folder = act("Open folder…", self.choose_folder, "Ctrl+O", "open-folder",
+                                   "Open a folder of images (JPEG, PNG, TIFF) or a saved project folder")
+        self.act_open_file = act("Open file…", self.choose_file, "Ctrl+Shift+O", "open-file",
+                                 "Open a COLMAP database (.db) with keypoints and matches, or a track file (.mat)")
+        self.act_open_project = act("Open project…", self.choose_project, None, None, "Open a saved Linea project folder")
+        self.act_sample = act("Sample", self.open_sample, None, "sample",
+                              "Open the bundled KITTI sample (15 frames of a drive, with calibration)")
+        self.act_save = act("Save", self.save_project, "Ctrl+S", "save",
+                            "Save settings, the last result and the feature cache in the project folder")
+        self.act_save_as = act("Save project as…", self.save_project_as, "Ctrl+Shift+S", None,
+                               "Save the project into a new folder")
+        self.act_run = act("Run", self.run, "Ctrl+R", "run", "Run the pipeline (only the stages whose settings changed)")
+        self.act_cancel = act("Cancel", self.cancel, "Esc", "stop", "Stop the running stage; the last result stays")
+        self.act_export_colmap = act("COLMAP model…", self.export_colmap, None, None,
+                                     "Write cameras.bin, images.bin and points3D.bin into a new folder")
+        self.act_export_ply = act("Point cloud (PLY)…", self.export_ply, None, None, "Write the coloured points as binary PLY")
+        self.act_export_all = act("Full output folder…", self.export_all, None, None,
+                                  "Write what `linea reconstruct` writes: report.json, cameras.json, points.ply, sparse/")
+        self.act_export_png = act("PNG of each view…", self.export_pngs, None, None,
+                                  "Save a PNG of the window and of each of the three views")
+        self.act_quit = act("Quit", self.close, "Ctrl+Q")
+        self.act_reset_view = act("Reset view", self.scene_view.reset_view, "Ctrl+0", "reset-view",
+                                  "Look along the camera path again")
+        self.act_about = act("About Linea", self.about)
+
+        mb = self.menuBar()
+        m = mb.addMenu("&File")
+        for a in (self.act_open_folder, self.act_open_file, self.act_open_project, self.act_sample):
+            m.addAction(a)
+        m.addSeparator()
+        m.addAction(self.act_save)
+        m.addAction(self.act_save_as)
+        m.addSeparator()
+        self.export_menu = m.addMenu(qicon("export"), "Export")
+        for a in (self.act_export_colmap, self.act_export_ply, self.act_export_all, self.act_export_png):
+            self.export_menu.addAction(a)
+        m.addSeparator()
+        m.addAction(self.act_quit)
+        m = mb.addMenu("&Run")
+        m.addAction(self.act_run)
+        m.addAction(self.act_cancel)
+        m = mb.addMenu("&View")
+        self.act_max = {}
+        for key, label, sc in (("graph", "Viewing graph", "Ctrl+1"), ("cover", "Triplet cover", "Ctrl+2"),
+                               ("scene", "3D result", "Ctrl+3")):
+            a = QAction(f"Maximise {label.lower()}", self, checkable=True)
+            a.setShortcut(QKeySequence(sc))
+            a.triggered.connect(lambda on, key=key: self.maximise_view(key if on else None))
+            self.act_max[key] = a
+            m.addAction(a)
+        a = QAction("Show all three views", self)
+        a.setShortcut(QKeySequence("Ctrl+4"))
+        a.triggered.connect(lambda: self.maximise_view(None))
+        m.addAction(a)
+        m.addSeparator()
+        m.addAction(self.act_reset_view)
+        m.addAction(self.settings_dock.toggleViewAction())
+        m.addAction(self.log_dock.toggleViewAction())
+        m = mb.addMenu("&Help")
+        m.addAction(self.act_about)
+
+        tb = self.addToolBar("Main")
+        tb.setObjectName("mainToolbar")
+        tb.setMovable(False)
+        tb.setToolButtonStyle(Qt.ToolButtonTextBesideIcon)
+        for a in (self.act_open_folder, self.act_open_file, self.act_save):
+            tb.addAction(a)
+        tb.addSeparator()
+        tb.addAction(self.act_run)
+        tb.widgetForAction(self.act_run).setObjectName("runButton")
+        tb.addAction(self.act_cancel)
+        tb.addSeparator()
+        exp = QToolButton()
+        exp.setText("Export")
+        exp.setIcon(qicon("export"))
+        exp.setToolButtonStyle(Qt.ToolButtonTextBesideIcon)
+        exp.setPopupMode(QToolButton.InstantPopup)
+        exp.setMenu(self.export_menu)
+        exp.setToolTip("Export the result: COLMAP model, PLY, full output folder, or PNGs of the views")
+        self.export_button = exp
+        tb.addWidget(exp)
+        tb.addAction(self.act_reset_view)
+        spacer = QWidget()
+        spacer.setSizePolicy(QSizePolicy.Expanding, QSizePolicy.Preferred)
+        tb.addWidget(spacer)
+        tb.addAction(self.act_sample)
+
+    # ------------------------------------------------------------------ messages
+    def show_message(self, title: str, text: str, icon=QMessageBox.Critical) -> QMessageBox | None:
+        """A window-modal message box that does not block the event loop (or stderr when headless)."""
+        log.log(logging.ERROR if icon == QMessageBox.Critical else logging.WARNING, "%s: %s", title, text)
+        if self.headless:
+            print(f"linea: {title}: {text}", file=sys.stderr)
+            return None
+        box = QMessageBox(icon, title, text, QMessageBox.Ok, self)
+        box.setWindowModality(Qt.WindowModal)
+        box.setAttribute(Qt.WA_DeleteOnClose)
+        self.message_boxes.append(box)
+        box.finished.connect(lambda _=None, b=box: self.message_boxes.remove(b) if b in self.message_boxes else None)
+        box.open()
+        return box
+
+    def error(self, title: str, text: str) -> None:
+        self.last_error = (title, text)
+        self.show_message(title, text, QMessageBox.Critical)
+
+    # ------------------------------------------------------------------ opening
+    def choose_folder(self):
+        d = QFileDialog.getExistingDirectory(self, "Open image folder or project", str(self.input_path or Path.home()))
+        if d:
+            self.open_path(d)
+
+    def choose_file(self):
+        f, _ = QFileDialog.getOpenFileName(self, "Open COLMAP database or track file", str(self.input_path or Path.home()),
+                                           "COLMAP database or track file (*.db *.mat);;All files (*)")
+        if f:
+            self.open_path(f)
+
+    def choose_project(self):
+        d = QFileDialog.getExistingDirectory(self, "Open Linea project", str(self.project_dir or Path.home()))
+        if d:
+            self.open_path(d)
+
+    def open_sample(self):
+        if not SAMPLE.is_dir():
+            self.error("Sample not found", f"The bundled sample is not installed here ({SAMPLE}).")
+            return
+        self.open_path(SAMPLE)
+
+    def open_path(self, path: str | Path) -> bool:
+        """Open an image folder, a .db or .mat file, or a project folder. Bad input: a message box, no change."""
+        if self.is_running():
+            self.error("Busy", "Cancel the running reconstruction before opening something else.")
+            return False
+        path = Path(path).expanduser()
+        try:
+            kind = self._check_input(path)
+        except InputError as e:
+            self.error("Cannot open this input", str(e))
+            return False
+        if kind == "project":
+            return self.load_project(path)
+        self._set_input(path, project_dir=None)
+        found = self.settings.suggest_calibration(self.input_path)
+        if found is not None:
+            log.info("using the calibration file found in the folder: %s (change it in Settings)", found)
+        log.info("opened %s %s", {"images": "image folder", "database": "COLMAP database", "tracks": "track file"}[kind], path)
+        return True
+
+    @staticmethod
+    def _check_input(path: Path) -> str:
+        """A quick check at open time; the thorough one (every image decoded) happens when running."""
+        if not path.exists():
+            raise InputError(f"{path}: no such file or folder")
+        if path.is_dir():
+            if projects.is_project(path):
+                return "project"
+            try:
+                files = [p for p in path.iterdir() if p.is_file()]
+            except OSError as e:
+                raise InputError(f"{path}: cannot list this folder ({e.strerror or e})") from None
+            if not any(p.suffix.lower() in IMAGE_SUFFIXES for p in files):
+                what = "is empty" if not files else "holds no JPEG, PNG or TIFF image"
+                raise InputError(f"{path}: this folder {what}. Open a folder of images, a COLMAP database (.db), "
+                                 "a track file (.mat) or a Linea project.")
+            return "images"
+        if path.suffix.lower() == ".db":
+            return "database"
+        if path.suffix.lower() == ".mat":
+            return "tracks"
+        raise InputError(f"{path.name}: Linea cannot open this type of file. Open a folder of images, a COLMAP "
+                         "database (.db), a track file (.mat) or a Linea project folder.")
+
+    def _set_input(self, path: Path, project_dir: Path | None):
+        self.input_path = path.resolve()
+        self.project_dir = project_dir
+        self.work_dir = project_dir if project_dir is not None else projects.session_folder(self.input_path)
+        if self.result is not None and self.result_path != self.input_path:
+            self._show_result(None)
+        self.progress_panel.reset()
+        self._set_running(False)
+        self._update_title()
+
+    # ------------------------------------------------------------------ running
+    def is_running(self) -> bool:
+        """A run is going (or queued behind a cancelled one that is still stopping)."""
+        return self.thread is not None or self._queued is not None
+
+    def run(self) -> bool:
+        """Start a run on the current input with the current settings (on a worker thread)."""
+        if self.is_running():
+            return False
+        if self.input_path is None:
+            self.error("Nothing to run", "Open an image folder, a COLMAP database, a track file or a project first.")
+            return False
+        try:
+            options = self.settings.options()
+        except (InputError, ValueError) as e:
+            self.error("Check the settings", str(e))
+            return False
+        start = first_stage_to_run(self.result, self.result_path, self.input_path, options)
+        self.work_dir.mkdir(parents=True, exist_ok=True)
+        req = RunRequest(self.input_path, options, self.work_dir / CACHE_FILES[0],
+                         self.result if start != "input" else None, start, self.ba_in_subprocess)
+        self.last_error = None
+        self.run_outcome = ""
+        self.progress_panel.start_run()
+        self._set_running(True)
+        if start != "input":
+            log.info("run: starting at %s (earlier stages unchanged since the last run)",
+                     LABELS[_progress_name(start)].lower())
+        if self.zombies:  # the cancelled run still winds down (it may be writing the cache): start after it
+            self._queued = req
+            self.stage_label.setText("Waiting for the cancelled run to stop…")
+            return True
+        self._start(req)
+        return True
+
+    def _start(self, req: RunRequest):
+        self._queued = None
+        t = PipelineThread(req, self)
+        t.progress.connect(self._on_progress)
+        t.stage_started.connect(self._on_stage_started)
+        t.stage_finished.connect(self._on_stage_finished)
+        t.stage_reused.connect(self._on_stage_reused)
+        t.succeeded.connect(self._on_succeeded)
+        t.failed.connect(self._on_failed)
+        t.cancelled.connect(self._on_cancelled)
+        t.finished.connect(self._on_thread_finished)
+        self.thread = t
+        self.last_record = t.record  # which thread ran which stage, for the status and the tests
+        self._run_t0 = time.perf_counter()
+        t.start()
+
+    def cancel(self) -> None:
+        """Stop the run now: the window is idle at once, the last result untouched; the thread winds down."""
+        t = self.thread
+        if self._queued is not None and t is None:
+            self._queued = None
+            self._end_run("cancelled")
+            return
+        if t is None:
+            return
+        t.cancel()
+        self.thread = None
+        self.zombies.append(t)
+        self._end_run("cancelled")
+        log.info("cancelled")
+
+    def _is_current(self) -> bool:
+        return self.sender() is not None and self.sender() is self.thread
+
+    def _on_progress(self, stage, fraction, message):
+        if self._is_current():
+            self.progress_panel.progress(stage, fraction, message)
+
+    def _on_stage_started(self, stage):
+        if self._is_current():
+            self.progress_panel.stage_started(stage)
+            self._update_stage_status()
+
+    def _on_stage_finished(self, stage, seconds, summary):
+        if self._is_current():
+            self.progress_panel.stage_finished(stage, seconds, summary)
+            if summary:
+                log.debug("%s done in %s: %s", stage, format_seconds(seconds), summary)
+
+    def _on_stage_reused(self, stage, why):
+        if self._is_current():
+            self.progress_panel.stage_reused(stage, why)
+
+    def _on_succeeded(self, result):
+        if not self._is_current():
+            return
+        self.thread = None
+        self.result_path = self.input_path
+        self._show_result(result)
+        r = result.report()
+        log.info("done: %s, %d of %d cameras registered, %.3f px (%.3f px before BA), %s",
+                 r["method"], r["n_registered"], r["n_images"], r["mean_reprojection_error_px"],
+                 r["mean_reprojection_error_px_before_ba"], format_seconds(time.perf_counter() - self._run_t0))
+        if result.notes:  # core has logged them as warnings already
+            self.statusBar().showMessage("Note: " + "; ".join(result.notes), 15000)
+        if self.project_dir is not None:
+            self.save_project(quiet=True)
+        self._end_run("done")
+
+    def _on_failed(self, kind, message):
+        if not self._is_current():
+            return
+        self.thread = None
+        self._end_run("failed")
+        title = {"input": "Cannot read the input", "reconstruction": "Cannot reconstruct"}.get(kind, "Internal error")
+        if kind == "internal":
+            message += "\n\nThe log panel has the details. The last result is unchanged."
+        self.error(title, message)
+
+    def _on_cancelled(self):
+        if self._is_current():  # cancelled from inside (rare: the flag was set elsewhere)
+            self.thread = None
+            self._end_run("cancelled")
+
+    def _on_thread_finished(self):
+        t = self.sender()
+        if t in self.zombies:
+            self.zombies.remove(t)
+            log.debug("the cancelled run has stopped")
+        if t is self.thread:  # finished without a verdict (should not happen)
+            self.thread = None
+            self._end_run("failed")
+        if t is not None:
+            t.deleteLater()
+        if not self.zombies and self._queued is not None:
+            self._start(self._queued)
+
+    def _end_run(self, outcome: str):
+        self.progress_panel.end_run(outcome)
+        self._set_running(False)
+        self.run_outcome = outcome
+        total = time.perf_counter() - getattr(self, "_run_t0", time.perf_counter())
+        self.stage_label.setText({"done": f"Done in {format_seconds(total)}", "cancelled": "Cancelled — the last result is unchanged",
+                                  "failed": "Failed — the last result is unchanged"}[outcome])
+        self.run_finished.emit(outcome)
+
+    def _set_running(self, running: bool):
+        """Enable what makes sense: while running only Cancel (and the views); exports need a result."""
+        for a in (self.act_open_folder, self.act_open_file, self.act_open_project, self.act_sample):
+            a.setEnabled(not running)
+        self.act_run.setEnabled(not running)
+        self.act_cancel.setEnabled(running)
+        self.settings.set_enabled_for_run(not running)
+        has = self.result is not None
+        for a in (self.act_export_colmap, self.act_export_ply, self.act_export_all):
+            a.setEnabled(has)
+        for a in (self.act_save, self.act_save_as):  # the cache may be written by the run: save after it
+            a.setEnabled(not running and (self.input_path is not None or has))
+        if running:
+            self._status_timer.start()
+            self.stage_label.setText("Starting…")
+        else:
+            self._status_timer.stop()
+
+    def _update_stage_status(self):
+        s = self.progress_panel.running_stage()
+        if s is None or not self.is_running():
+            return
+        r = self.progress_panel.rows[s]
+        pct = f" {100 * r.fraction:.0f}%" if r.bar.maximum() > 0 else ""
+        self.stage_label.setText(f"● {LABELS[s]}{pct} · {self.progress_panel.eta_text(s)}"
+                                 + (f" · {r.message}" if r.message else ""))
+
+    # ------------------------------------------------------------------ results and views
+    def _show_result(self, result):
+        self.selection.clear()
+        for d in (self.match_viewer, self.inspector):
+            if d is not None:
+                d.close()
+        self.result = result
+        for v in self.views.values():
+            v.set_result(result)
+        if result is None:
+            self.result_path = None
+        self._set_running(self.is_running())
+        self._update_title()
+
+    def maximise_view(self, name: str | None):
+        for key, v in self.views.items():
+            v.setVisible(name is None or key == name)
+            b = v.panel.max_button
+            b.blockSignals(True)
+            b.setChecked(key == name)
+            b.setIcon(qicon("restore" if key == name else "maximise"))
+            b.blockSignals(False)
+            self.act_max[key].setChecked(key == name)
+
+    def open_match_viewer(self, p: int):
+        if self.result is None:
+            return
+        from .dialogs.match_viewer import MatchViewer
+
+        if self.match_viewer is None:
+            self.match_viewer = MatchViewer(self)
+        self.match_viewer.show_pair(self.result, p)
+        self.match_viewer.show()
+        self.match_viewer.raise_()
+
+    def open_inspector(self, k: int):
+        if self.result is None:
+            return
+        from .dialogs.triplet_inspector import TripletInspector
+
+        if self.inspector is None:
+            self.inspector = TripletInspector(self)
+            self.inspector.camera_selected.connect(lambda i: self.selection.select_camera(i, "inspector"))
+        self.inspector.show_triplet(self.result, k)
+        self.inspector.show()
+        self.inspector.raise_()
+
+    def _selection_status(self):
+        if self.result is None or self.is_running():
+            return
+        g = self.result.inputs.graph
+        s = self.selection
+        if s.camera is not None:
+            self.stage_label.setText(f"Selected camera {s.camera}: {g.names[s.camera]}")
+        elif s.triplet is not None:
+            t = self.result.cover.triplets[s.triplet]
+            self.stage_label.setText(f"Selected triplet {s.triplet}: " + ", ".join(g.names[i] for i in t))
+
+    def _settings_changed(self):
+        if self.result is not None and self.input_path is not None and not self.is_running():
+            try:
+                start = first_stage_to_run(self.result, self.result_path, self.input_path, self.settings.options())
+            except (InputError, ValueError):
+                return
+            self.act_run.setToolTip(f"Run the pipeline from {LABELS.get(_progress_name(start), start).lower()} "
+                                    "(earlier stages are unchanged)")
+
+    # ------------------------------------------------------------------ projects
+    def save_project(self, quiet: bool = False) -> bool:
+        if self.project_dir is None:
+            return self.save_project_as()
+        return self._save_to(self.project_dir, quiet)
+
+    def save_project_as(self, folder: str | Path | None = None) -> bool:
+        if folder is None:
+            folder = QFileDialog.getExistingDirectory(self, "Save project in folder (new or empty)", str(Path.home()))
+            if not folder:
+                return False
+        folder = Path(folder)
+        if folder.exists() and any(folder.iterdir()) and not projects.is_project(folder):
+            self.error("Cannot save the project here", f"{folder} is not empty and is not a Linea project. "
+                                                       "Choose a new or empty folder.")
+            return False
+        return self._save_to(folder, False)
+
+    def _save_to(self, folder: Path, quiet: bool) -> bool:
+        try:
+            options = self.settings.options()
+        except (InputError, ValueError):
+            options = self.result.options if self.result is not None else PipelineOptions()
+        try:
+            projects.save_project(folder, self.input_path, options, self.result, cache_from=self.work_dir)
+        except (OSError, projects.ProjectError) as e:
+            self.error("Cannot save the project", str(e))
+            return False
+        self.project_dir = self.work_dir = folder.resolve()
+        self._update_title()
+        if not quiet:
+            log.info("project saved in %s", folder)
+        self.statusBar().showMessage(f"Project saved in {folder}", 4000)
+        return True
+
+    def load_project(self, folder: str | Path) -> bool:
+        try:
+            p = projects.load_project(folder)
+        except projects.ProjectError as e:
+            self.error("Cannot open the project", str(e))
+            return False
+        self.settings.set_options(p.options)
+        self.input_path = p.input_path
+        self.project_dir = self.work_dir = p.folder.resolve()
+        self._show_result(p.result)
+        self.result_path = self.input_path if p.result is not None else None
+        if p.result is not None:
+            self.progress_panel.show_result_timings(p.result.timings)
+        else:
+            self.progress_panel.reset()
+        self._update_title()
+        log.info("opened project %s (saved %s)%s", p.folder, p.saved_at, "" if p.result is None else
+                 ": showing its last result")
+        if p.warnings:
+            self.show_message("Project opened with warnings", "\n".join(p.warnings), QMessageBox.Warning)
+        return True
+
+    # ------------------------------------------------------------------ export
+    def _need_result(self) -> bool:
+        if self.result is None:
+            self.error("Nothing to export", "Run the pipeline first.")
+            return False
+        return True
+
+    def export_colmap(self, folder=None):
+        if not self._need_result():
+            return False
+        folder = folder or QFileDialog.getExistingDirectory(self, "Export COLMAP model into (new or empty) folder")
+        if not folder:
+            return False
+        from .export import export_colmap
+
+        return self._export(lambda: export_colmap(self.result, folder), f"COLMAP model written to {folder}")
+
+    def export_ply(self, path=None):
+        if not self._need_result():
+            return False
+        path = path or QFileDialog.getSaveFileName(self, "Export point cloud", "points.ply", "PLY (*.ply)")[0]
+        if not path:
+            return False
+        from .export import export_ply
+
+        return self._export(lambda: export_ply(self.result, path), f"point cloud written to {path}")
+
+    def export_all(self, folder=None):
+        if not self._need_result():
+            return False
+        folder = folder or QFileDialog.getExistingDirectory(self, "Export full output into (new or empty) folder")
+        if not folder:
+            return False
+        from .export import export_all
+
+        cache = self.work_dir / CACHE_FILES[0] if self.work_dir else None
+        return self._export(lambda: export_all(self.result, folder, cache if cache and cache.exists() else None),
+                            f"output folder written: {folder}")
+
+    def _export(self, fn, done: str) -> bool:
+        try:
+            fn()
+        except (InputError, OSError, ValueError) as e:
+            self.error("Export failed", str(e))
+            return False
+        log.info("%s", done)
+        self.statusBar().showMessage(done, 5000)
+        return True
+
+    def export_pngs(self, folder=None) -> list[Path]:
+        folder = folder or QFileDialog.getExistingDirectory(self, "Save PNGs of the views into folder")
+        if not folder:
+            return []
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        out = []
+        try:
+            for name, fn in (("window", self.grab_window), ("graph", lambda: self.grab_view("graph")),
+                             ("cover", lambda: self.grab_view("cover")), ("scene", lambda: self.grab_view("scene"))):
+                p = folder / f"{name}.png"
+                if not fn().save(str(p)):
+                    raise OSError(f"cannot write {p}")
+                out.append(p)
+        except OSError as e:
+            self.error("Export failed", str(e))
+            return out
+        log.info("PNGs written to %s", folder)
+        return out
+
+    def grab_view(self, name: str) -> QImage:
+        """A view panel (header, legend and canvas) as an image; the 3D canvas via its GL framebuffer."""
+        v = self.views[name]
+        if name == "scene":
+            self.scene_view.plotter.render()
+        QApplication.processEvents()
+        return v.grab().toImage()
+
+    def grab_window(self) -> QImage:
+        self.scene_view.plotter.render()
+        QApplication.processEvents()
+        return self.grab().toImage()
+
+    # ------------------------------------------------------------------ misc
+    def _update_title(self):
+        what = self.project_dir.name if self.project_dir else (self.input_path.name if self.input_path else "")
+        self.setWindowTitle(f"Linea — {what}" if what else "Linea")
+        parts = []
+        if self.input_path is not None:
+            parts.append(str(self.input_path))
+        if self.project_dir is not None:
+            parts.append(f"project {self.project_dir}")
+        self.input_label.setText("  ·  ".join(parts))
+
+    def about(self):
+        self.show_message("About Linea", f"Linea {__version__}\n\nGlobal structure from motion that keeps working when "
+                          "camera centres are collinear: tensor averaging with virtual cameras (VC) and rank-4 "
+                          "averaging (R4).", QMessageBox.Information)
+
+    def dragEnterEvent(self, e):
+        if e.mimeData().hasUrls() and any(u.isLocalFile() for u in e.mimeData().urls()):
+            e.acceptProposedAction()
+
+    def dropEvent(self, e):
+        paths = [u.toLocalFile() for u in e.mimeData().urls() if u.isLocalFile()]
+        if paths:
+            e.acceptProposedAction()
+            QTimer.singleShot(0, lambda: self.open_path(paths[0]))
+
+    def closeEvent(self, e):
+        for t in [self.thread, *self.zombies]:
+            if t is not None:
+                t.cancel()
+        for t in [self.thread, *self.zombies]:
+            if t is not None:
+                t.wait(3000)
+        self.thread = None
+        LogPanel.uninstall(self.log_handler)
+        try:
+            self.scene_view.plotter.close()
+        except Exception:
+            pass
+        super().closeEvent(e)
+
+
+def _progress_name(run_stage: str) -> str:
+    return {"input": "features", "refine": "bundle_adjustment"}.get(run_stage, run_stage)
+
+
+# ---------------------------------------------------------------------- launching
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="linea", description="Linea: global structure from motion for collinear cameras. "
+                                "Opens the desktop application (subcommands: reconstruct, benchmark).")
+    p.add_argument("path", nargs="?", help="image folder, COLMAP database (.db), track file (.mat) or project folder")
+    p.add_argument("--run", action="store_true", help="run the pipeline as soon as the window is open")
+    p.add_argument("--exit", action="store_true", help="quit when the run (and screenshots) are done; exit code 0 on success")
+    p.add_argument("--screenshot", metavar="PNG", help="save a screenshot of the whole window (after --run)")
+    p.add_argument("--screenshot-inspector", metavar="PNG", help="open the triplet inspector and save a screenshot of it")
+    p.add_argument("--screenshot-3d", metavar="PNG", help="save a screenshot of the 3D view")
+    p.add_argument("--screenshot-views", metavar="DIR", help="save window.png, graph.png, cover.png and scene.png here")
+    p.add_argument("--triplet", type=int, help="triplet for --screenshot-inspector (default: the first collinear one with a virtual camera)")
+    p.add_argument("--select", type=int, metavar="CAMERA", help="select this camera before the screenshots")
+    p.add_argument("--size", default="1600x1000", help="window size WxH (default 1600x1000)")
+    p.add_argument("--save-project", metavar="DIR", help="save the project here after the run")
+    g = p.add_argument_group("settings (default: core's defaults, as in linea reconstruct)")
+    g.add_argument("--method", choices=["auto", "vc", "r4", "gpsfm", "gesfm"])
+    cal = g.add_mutually_exclusive_group()
+    cal.add_argument("--calibration", metavar="FILE")
+    cal.add_argument("--focal", type=float, metavar="PX")
+    cal.add_argument("--uncalibrated", action="store_true")
+    g.add_argument("--pairing", choices=["sequential", "exhaustive"])
+    g.add_argument("--overlap", type=int)
+    g.add_argument("--no-ba", action="store_true")
+    g.add_argument("--threads", type=int)
+    g.add_argument("--seed", type=int)
+    g.add_argument("--in-process-ba", action="store_true", help=argparse.SUPPRESS)
+    return p
+
+
+def _apply_cli_settings(window: MainWindow, a) -> None:
+    s = window.settings
+    try:
+        o = s.options()
+    except InputError:
+        o = PipelineOptions()
+    fe = o.frontend
+    if a.pairing:
+        fe = replace(fe, pairing=a.pairing)
+    if a.overlap:
+        fe = replace(fe, overlap=a.overlap)
+    if a.threads:
+        fe = replace(fe, threads=a.threads)
+    o = replace(o, frontend=fe)
+    if a.method:
+        o = replace(o, method=a.method)
+    if a.calibration:
+        o = replace(o, calibration=str(Path(a.calibration).resolve()), focal=None, uncalibrated=False)
+    elif a.focal:
+        o = replace(o, calibration=None, focal=a.focal, uncalibrated=False)
+    elif a.uncalibrated:
+        o = replace(o, calibration=None, focal=None, uncalibrated=True)
+    if a.no_ba:
+        o = replace(o, bundle_adjustment=False)
+    if a.seed is not None:
+        o = replace(o, seed=a.seed, solver=replace(o.solver, seed=a.seed))
+    s.set_options(o)
+
+
+def wait_until(predicate, timeout_s: float, app=None) -> bool:
+    """Process events until predicate() holds (or the timeout): for scripts and tests, never inside a slot."""
+    app = app or QApplication.instance()
+    t0 = time.perf_counter()
+    while not predicate():
+        if time.perf_counter() - t0 > timeout_s:
+            return False
+        app.processEvents(QEventLoop.AllEvents, 50)
+        time.sleep(0.01)
+    return True
+
+
+def take_screenshots(window: MainWindow, a) -> list[str]:
+    """The screenshots asked for on the command line; returns the files written."""
+    out = []
+    app = QApplication.instance()
+    if a.select is not None and window.result is not None:
+        window.selection.select_camera(a.select, "cli")
+    wait_until(lambda: False, 0.4, app)  # let the views settle and the GL view render
+
+    def save(img: QImage, path: str):
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        if not img.save(path):
+            raise OSError(f"cannot write {path}")
+        out.append(path)
+
+    if a.screenshot:
+        save(window.grab_window(), a.screenshot)
+    if a.screenshot_3d:  # the 3D view alone, maximised in the window, so the PNG has room
+        window.maximise_view("scene")
+        wait_until(lambda: False, 0.3, app)  # let the layout give the 3D view its new size first
+        window.scene_view.reset_view()
+        wait_until(lambda: False, 0.3, app)
+        save(window.grab_view("scene"), a.screenshot_3d)
+        window.maximise_view(None)
+        wait_until(lambda: False, 0.2, app)
+    if a.screenshot_views:
+        out.extend(str(p) for p in window.export_pngs(a.screenshot_views))
+    if a.screenshot_inspector and window.result is not None:
+        k = a.triplet
+        if k is None:
+            c = window.result.cover
+            v = window.result.averaged.virtual
+            cands = list(v.anchor) if v is not None and v.n else list(c.kept.nonzero()[0])
+            k = int(cands[len(cands) // 2]) if cands else 0
+        window.open_inspector(k)
+        dlg = window.inspector
+        dlg.resize(1400, 900)
+        wait_until(lambda: False, 0.4, app)
+        save(dlg.grab().toImage(), a.screenshot_inspector)
+    return out
+
+
+def launch(argv: list[str] | None = None) -> int:
+    """`linea [PATH] [options]`: open the window (see _parser for the scripted form)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    a = _parser().parse_args(argv)
+    platform = os.environ.get("QT_QPA_PLATFORM", "")
+    no_display = sys.platform.startswith("linux") and not platform and not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    if platform in ("offscreen", "minimal") or no_display:  # Qt would abort without a word worth reading
+        print("linea: the desktop application needs a display (its 3D view uses OpenGL). Without one, use "
+              "`linea reconstruct INPUT --out DIR`, or run the window under Xvfb: "
+              "xvfb-run -a linea FOLDER --run --screenshot out.png --exit", file=sys.stderr)
+        return EXIT_INPUT
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
+    for h in logging.getLogger().handlers:  # the terminal gets info and up; debug lines only in the panel
+        if h.level == logging.NOTSET:
+            h.setLevel(logging.INFO)
+    app = QApplication.instance() or QApplication([sys.argv[0]] + [])
+    app.setApplicationName("Linea")
+    app.setOrganizationName("Linea")
+    app.setDesktopFileName("linea")
+    style.apply_theme(app)
+    headless = bool(a.exit)
+    w = MainWindow(headless=headless, ba_in_subprocess=not a.in_process_ba)
+    try:
+        width, height = (int(x) for x in a.size.lower().split("x"))
+        w.resize(width, height)
+    except ValueError:
+        print(f"linea: --size must be WxH, not {a.size}", file=sys.stderr)
+        return EXIT_INPUT
+    w.show()
+    if a.path:
+        if not w.open_path(a.path) and headless:
+            return EXIT_INPUT
+    _apply_cli_settings(w, a)
+    code = {"value": EXIT_OK}
+
+    def finish(outcome: str):
+        if outcome == "done":
+            try:
+                if a.save_project and not w.save_project_as(a.save_project):
+                    code["value"] = EXIT_INPUT
+                for p in take_screenshots(w, a):
+                    print(p)
+            except OSError as e:
+                print(f"linea: {e}", file=sys.stderr)
+                code["value"] = EXIT_INPUT
+        elif outcome == "cancelled":
+            code["value"] = EXIT_CANCELLED
+        else:  # the same exit codes as `linea reconstruct`
+            title = (w.last_error or ("", ""))[0]
+            code["value"] = {"Cannot reconstruct": EXIT_RECONSTRUCTION, "Internal error": EXIT_INTERNAL}.get(title, EXIT_INPUT)
+        if a.exit:
+            w.close()
+            app.exit(code["value"])
+
+    if a.run:
+        w.run_finished.connect(finish)
+        QTimer.singleShot(0, lambda: (w.run() or (a.exit and finish("failed"))))
+    elif a.exit:
+        QTimer.singleShot(0, lambda: finish("done"))
+    rc = app.exec()
+    return code["value"] if a.exit else rc
+
+
+def gui_main() -> int:
+    """Entry point for `[project.gui-scripts]`: always the GUI."""
+    return launch(sys.argv[1:])

@@ -1,0 +1,1 @@
+"""The three linked views: viewing graph, triplet cover, 3D scene."""
