@@ -265,18 +265,19 @@ def _database_images(path: Path):
     """Names and sizes of a database's images, in Linea's (natural sort) order."""
     import sqlite3
 
-    con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    from .io.colmap_db import read_only_uri
+    from .io.images import natural_key
+
+    con = sqlite3.connect(read_only_uri(path), uri=True)
     try:
         rows = con.execute("SELECT images.name, cameras.width, cameras.height FROM images JOIN cameras "
                            "ON images.camera_id = cameras.camera_id").fetchall()
-    except sqlite3.Error as e:
+        rows.sort(key=lambda r: natural_key(r[0]))
+        return [r[0] for r in rows], np.array([[r[1], r[2]] for r in rows], float)
+    except (sqlite3.Error, ValueError, TypeError) as e:  # a damaged table may hold text or NULL anywhere
         raise InputError(f"{path}: not a COLMAP database ({e})") from None
     finally:
         con.close()
-    from .io.images import natural_key
-
-    rows.sort(key=lambda r: natural_key(r[0]))
-    return [r[0] for r in rows], np.array([[r[1], r[2]] for r in rows], float)
 
 
 # ---------------------------------------------------------------------------

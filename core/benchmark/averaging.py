@@ -33,16 +33,24 @@ def straightest_window(n: int, sequences=("00", "06", "07")) -> tuple[str, int]:
     return best[1], best[2]
 
 
-def run_size(n: int, method: str, calibrated: bool = True, seed: int = 0, noise: float = 0.5) -> dict:
-    from ..graph.cover import CoverOptions, build_cover
+def make_input(n: int, calibrated: bool = True, seed: int = 0, noise: float = 0.5):
+    """The scene, its measured graph and tracks for n cameras (built once, timed many times)."""
     from ..graph.tracks import build_tracks
-    from ..solver import SolverOptions, add_virtual_cameras, average_tensors, recover_models
 
     seq, start = straightest_window(n)
     scene = make_scene(SceneOptions(layout="kitti", n_cameras=n, n_points=60 * n, seed=seed,
                                     kitti_sequence=seq, kitti_start=start))
     graph = measure(scene, MeasureOptions(noise_px=noise, calibrated=calibrated, seed=seed, max_pairs_per_image=8))
-    tracks = build_tracks(graph)
+    return scene, graph, build_tracks(graph), (seq, start)
+
+
+def run_size(data, method: str) -> dict:
+    from ..graph.cover import build_cover
+    from ..solver import SolverOptions, add_virtual_cameras, average_tensors, recover_models
+
+    scene, graph, tracks, (seq, start) = data
+    n = graph.n_images
+    calibrated = graph.calibrated
     options = SolverOptions()
     t = {}
     t0 = time.perf_counter()
@@ -85,9 +93,10 @@ def main(a) -> int:
     print("| method | n | triplets | virtual | ADMM iters | cover s | averaging s | recovery s | stitching s | "
           "avg+rec s | registered | pos. error before BA (m) | mean baseline (m) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    inputs = {n: make_input(n) for n in a.sizes}
     for method in a.methods:
         for n in a.sizes:
-            runs = [run_size(n, method, seed=0) for _ in range(a.repeats)]
+            runs = [run_size(inputs[n], method) for _ in range(a.repeats)]
             med = {k: float(np.median([r["time_s"][k] for r in runs])) for k in runs[0]["time_s"]}
             r = dict(runs[0], time_s_median=med, repeats=a.repeats)
             rows.append(r)

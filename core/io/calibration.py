@@ -68,13 +68,18 @@ def _is_number(t: str) -> bool:
 def _check_K(path: Path, K: np.ndarray, what: str = "K") -> np.ndarray:
     if not np.all(np.isfinite(K)):
         raise InputError(f"{path}: {what} holds NaN or Inf")
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise InputError(f"{path}: {what} has a non-positive focal length (fx={K[0, 0]:g}, fy={K[1, 1]:g})")
     if abs(K[2, 2]) < 1e-12:
         raise InputError(f"{path}: {what} has K[2,2] = 0")
-    K = K / K[2, 2]
+    with np.errstate(over="ignore"):
+        K = K / K[2, 2]  # before the checks: K[2,2] < 0 flips the focal lengths' signs, a tiny one overflows
+    if not np.all(np.isfinite(K)):
+        raise InputError(f"{path}: {what} holds values too large for an intrinsics matrix")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(f"{path}: {what} has a non-positive focal length (fx={K[0, 0]:g}, fy={K[1, 1]:g})")
     if np.any(np.abs(K[1, 0]) > 1e-9) or np.any(np.abs(K[2, :2]) > 1e-9):
         raise InputError(f"{path}: {what} is not upper triangular, so it is not an intrinsics matrix")
+    if not np.all(np.isfinite(np.linalg.inv(K))):
+        raise InputError(f"{path}: {what} cannot be inverted (focal length fx={K[0, 0]:g}, fy={K[1, 1]:g})")
     return K
 
 
@@ -107,8 +112,7 @@ def _read_kitti(path: Path, lines) -> np.ndarray:
 
 
 def _read_K_txt(path: Path, lines) -> np.ndarray:
-    tokens = [t for _, ts in lines for t in ts]
-    vals = _numbers(path, lines[0][0], tokens)
+    vals = [v for k, ts in lines for v in _numbers(path, k, ts)]  # per line: the message names the right line
     return _check_K(path, np.array(vals).reshape(3, 3))
 
 
@@ -129,6 +133,12 @@ def _colmap_K(path: Path, model: str, params: np.ndarray, cam_id, width=None, he
     return K
 
 
+def _check_size(path: Path, cam_id, w: float, h: float) -> None:
+    """A camera's width and height: whole positive numbers of pixels (int() of NaN or Inf would raise)."""
+    if not all(np.isfinite(v) and v >= 1 and v == int(v) for v in (w, h)):
+        raise InputError(f"{path}: camera {cam_id}: width and height must be positive whole numbers of pixels, got {w:g} x {h:g}")
+
+
 def _read_colmap_txt(path: Path, lines) -> tuple[list[np.ndarray], list[tuple[int, int] | None]]:
     Ks, sizes = [], []
     for k, t in lines:
@@ -137,6 +147,7 @@ def _read_colmap_txt(path: Path, lines) -> tuple[list[np.ndarray], list[tuple[in
         cam_id, model = t[0], t[1].upper()
         nums = _numbers(path, k, [t[2], t[3]] + t[4:])
         w, h, params = nums[0], nums[1], np.array(nums[2:])
+        _check_size(path, cam_id, w, h)
         Ks.append(_colmap_K(path, model, params, cam_id))
         sizes.append((int(w), int(h)))
     return Ks, sizes
@@ -164,6 +175,7 @@ def _read_colmap_bin(path: Path) -> tuple[list[np.ndarray], list[tuple[int, int]
     Ks, sizes = [], []
     for cam_id in sorted(rec.cameras):
         cam = rec.cameras[cam_id]
+        _check_size(path, cam_id, float(cam.width), float(cam.height))
         Ks.append(_colmap_K(path, cam.model.name, np.asarray(cam.params, float), cam_id))
         sizes.append((int(cam.width), int(cam.height)))
     if not Ks:
@@ -198,7 +210,7 @@ def read_calibration(path: str | Path, n_images: int, sizes: np.ndarray | None =
         Ks, cam_sizes = _read_colmap_bin(path)
     else:
         try:
-            text = path.read_text()
+            text = path.read_text(encoding="utf-8-sig")  # not the locale's encoding; Windows editors add a BOM
         except UnicodeDecodeError:
             raise InputError(f"{path}: not a text calibration file (use a .bin name for COLMAP binary)") from None
         lines = _content_lines(text)
@@ -243,9 +255,12 @@ def _rescale_to(path: Path, K: np.ndarray, cam_sizes: np.ndarray, sizes: np.ndar
                          f"{sizes[i, 0]:.0f}x{sizes[i, 1]:.0f}")
     log.warning("%s: calibration made at another resolution; rescaling K to the image size", path)
     K = K.copy()
-    K[:, 0, :] *= s[:, 0, None]
-    K[:, 1, :] *= s[:, 1, None]
+    with np.errstate(over="ignore"):
+        K[:, 0, :] *= s[:, 0, None]
+        K[:, 1, :] *= s[:, 1, None]
     # keep pixel-centre convention: (x + 0.5) scales, not x
     K[:, 0, 2] += 0.5 * (s[:, 0] - 1.0)
     K[:, 1, 2] += 0.5 * (s[:, 1] - 1.0)
+    if not np.all(np.isfinite(K)) or not np.all(np.isfinite(np.linalg.inv(K))):
+        raise InputError(f"{path}: rescaled to the image size, K is no longer a usable intrinsics matrix")
     return K

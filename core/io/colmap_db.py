@@ -255,11 +255,16 @@ class _Camera:
     prior_focal: bool
 
 
+def read_only_uri(path: Path) -> str:
+    """An SQLite URI that opens `path` read-only; percent-encoded, since '#', '?' and '%' are legal in names."""
+    return Path(path).resolve().as_uri() + "?mode=ro"
+
+
 def _connect(path: Path) -> sqlite3.Connection:
     if not path.is_file():
         raise InputError(f"{path}: database not found")
     try:
-        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        con = sqlite3.connect(read_only_uri(path), uri=True)
         tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
     except sqlite3.DatabaseError as e:
         raise InputError(f"{path}: not a COLMAP database ({e})") from None
@@ -294,8 +299,10 @@ def _read_cameras(con, path: Path) -> dict[int, _Camera]:
             name = pycolmap.CameraModelId(int(model)).name
         except Exception:
             raise InputError(f"{path}: camera {cid} has unknown model id {model}") from None
-        p = np.frombuffer(params or b"", np.float64).copy()
-        cams[int(cid)] = _Camera(name, int(w), int(h), p, bool(prior))
+        if not (isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0):
+            raise InputError(f"{path}: camera {cid} has an invalid image size {w!r} x {h!r}")
+        p = np.frombuffer(params if isinstance(params, bytes) else b"", np.float64).copy()
+        cams[int(cid)] = _Camera(name, w, h, p, bool(prior))
     return cams
 
 
@@ -305,6 +312,8 @@ def _pinhole(cam: _Camera, path: Path, cid: int) -> tuple[np.ndarray, bool]:
 
     try:
         c = pycolmap.Camera(camera_id=cid, model=cam.model, width=cam.width, height=cam.height, params=cam.params)
+        if not c.verify_params():  # the wrong number of parameters for the model
+            raise ValueError
         fi, pi = c.focal_length_idxs(), c.principal_point_idxs()
         fx, fy = cam.params[fi[0]], cam.params[fi[-1]]
         cx, cy = cam.params[pi[0]], cam.params[pi[1]]
@@ -317,12 +326,15 @@ def _pinhole(cam: _Camera, path: Path, cid: int) -> tuple[np.ndarray, bool]:
     return K, bool(np.any(extra != 0))
 
 
-def _undistort(cam: _Camera, cid: int, K: np.ndarray, x_colmap: np.ndarray) -> np.ndarray:
+def _undistort(cam: _Camera, cid: int, K: np.ndarray, x_colmap: np.ndarray, path: Path) -> np.ndarray:
     """Pinhole (Linea) pixels of distorted COLMAP pixels, through the camera model."""
     import pycolmap
 
     c = pycolmap.Camera(camera_id=cid, model=cam.model, width=cam.width, height=cam.height, params=cam.params)
     u = np.asarray(c.cam_from_img(np.ascontiguousarray(x_colmap, np.float64)))
+    if not np.all(np.isfinite(u)):
+        raise InputError(f"{path}: camera {cid} ({cam.model}): its distortion parameters {cam.params} cannot be inverted "
+                         f"at {int(np.count_nonzero(~np.isfinite(u).all(axis=1)))} keypoint(s)")
     return u * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
 
 
@@ -343,36 +355,13 @@ def read_database(path: str | Path, K: np.ndarray | None = None, calibrated: boo
     path = Path(path)
     con = _connect(path)
     try:
-        cams = _read_cameras(con, path)
-        rows = list(con.execute("SELECT image_id, name, camera_id FROM images"))
-        if len(rows) < min_images:
-            raise InputError(f"{path}: {len(rows)} image(s); structure from motion needs at least {min_images}")
-        rows.sort(key=lambda r: natural_key(r[1]))
-        ids = np.array([r[0] for r in rows], dtype=np.int64)
-        names = [r[1] for r in rows]
-        cam_of = [int(r[2]) for r in rows]
-        bad = [c for c in cam_of if c not in cams]
-        if bad:
-            raise InputError(f"{path}: image(s) refer to camera id(s) {sorted(set(bad))} that the cameras table lacks")
-        index = {int(i): k for k, i in enumerate(ids)}
-        n = len(ids)
-        kp_raw: list[np.ndarray | None] = [None] * n
-        for iid, r, c, data in con.execute("SELECT image_id, rows, cols, data FROM keypoints"):
-            if int(iid) not in index:
-                raise InputError(f"{path}: keypoints for image id {iid}, which is not in the images table")
-            if r and c not in (2, 4, 6):
-                raise InputError(f"{path}: keypoints of image {iid} have {c} columns (expected 2, 4 or 6)")
-            kp_raw[index[int(iid)]] = _blob(data, np.float32, r, c, f"keypoints of image {iid}", path)[:, :2].astype(np.float64) if r else np.zeros((0, 2))
-        if all(k is None or len(k) == 0 for k in kp_raw):
-            raise InputError(f"{path}: the database holds no keypoints; run feature extraction first")
-        missing = [names[k] for k in range(n) if kp_raw[k] is None]
-        if missing:
-            log.warning("%s: %d image(s) have no keypoints: %s", path, len(missing), ", ".join(missing[:5]))
-        kp_raw = [np.zeros((0, 2)) if k is None else k for k in kp_raw]
-        matches = _read_pairs(con, "SELECT pair_id, rows, cols, data FROM matches", index, kp_raw, path, "matches")
-        tvgs = _read_tvgs(con, index, kp_raw, path)
+        cams, ids, names, cam_of, kp_raw, matches, tvgs = _read_tables(con, path, min_images)
+    except (sqlite3.Error, ValueError, TypeError, OverflowError) as e:
+        # SQLite stores whatever a damaged or foreign writer put in a column (text in an id, NULL blobs)
+        raise InputError(f"{path}: malformed COLMAP database ({type(e).__name__}: {e})") from None
     finally:
         con.close()
+    n = len(ids)
     if not matches and not tvgs:
         raise InputError(f"{path}: the database holds keypoints but no matches; run matching first")
 
@@ -384,7 +373,7 @@ def read_database(path: str | Path, K: np.ndarray | None = None, calibrated: boo
     keypoints = []
     for k, c in enumerate(cam_of):
         if distorted[k] and len(kp_raw[k]):
-            keypoints.append(_undistort(cams[c], c, K_db[k], kp_raw[k]))
+            keypoints.append(_undistort(cams[c], c, K_db[k], kp_raw[k], path))
         else:
             keypoints.append(kp_raw[k] - COLMAP_PIXEL_OFFSET)
     if distorted.any():
@@ -451,11 +440,50 @@ def read_database(path: str | Path, K: np.ndarray | None = None, calibrated: boo
     )
 
 
+
+def _read_tables(con, path: Path, min_images: int):
+    """Cameras, images (natural order), keypoints, matches and two-view geometries, checked for consistency."""
+    cams = _read_cameras(con, path)
+    rows = list(con.execute("SELECT image_id, name, camera_id FROM images"))
+    if len(rows) < min_images:
+        raise InputError(f"{path}: {len(rows)} image(s); structure from motion needs at least {min_images}")
+    rows.sort(key=lambda r: natural_key(r[1]))
+    ids = np.array([r[0] for r in rows], dtype=np.int64)
+    names = [r[1] for r in rows]
+    cam_of = [int(r[2]) for r in rows]
+    bad = [c for c in cam_of if c not in cams]
+    if bad:
+        raise InputError(f"{path}: image(s) refer to camera id(s) {sorted(set(bad))} that the cameras table lacks")
+    index = {int(i): k for k, i in enumerate(ids)}
+    n = len(ids)
+    kp_raw: list[np.ndarray | None] = [None] * n
+    for iid, r, c, data in con.execute("SELECT image_id, rows, cols, data FROM keypoints"):
+        if int(iid) not in index:
+            raise InputError(f"{path}: keypoints for image id {iid}, which is not in the images table")
+        if r and c not in (2, 4, 6):
+            raise InputError(f"{path}: keypoints of image {iid} have {c} columns (expected 2, 4 or 6)")
+        kp_raw[index[int(iid)]] = _blob(data, np.float32, r, c, f"keypoints of image {iid}", path)[:, :2].astype(np.float64) if r else np.zeros((0, 2))
+    bad = [names[k] for k, x in enumerate(kp_raw) if x is not None and not np.all(np.isfinite(x))]
+    if bad:
+        raise InputError(f"{path}: keypoints with NaN or Inf coordinates in {', '.join(bad[:5])}")
+    if all(k is None or len(k) == 0 for k in kp_raw):
+        raise InputError(f"{path}: the database holds no keypoints; run feature extraction first")
+    missing = [names[k] for k in range(n) if kp_raw[k] is None]
+    if missing:
+        log.warning("%s: %d image(s) have no keypoints: %s", path, len(missing), ", ".join(missing[:5]))
+    kp_raw = [np.zeros((0, 2)) if k is None else k for k in kp_raw]
+    matches = _read_pairs(con, "SELECT pair_id, rows, cols, data FROM matches", index, kp_raw, path, "matches")
+    tvgs = _read_tvgs(con, index, kp_raw, path)
+    return cams, ids, names, cam_of, kp_raw, matches, tvgs
+
+
 def _check_pair(pid, rows, cols, data, index, kp, path, what):
     pid = int(pid)
     id1, id2 = pid // MAX_IMAGE_ID, pid % MAX_IMAGE_ID
     if id1 not in index or id2 not in index:
         raise InputError(f"{path}: {what} for image ids ({id1}, {id2}), not both in the images table")
+    if id1 == id2:
+        raise InputError(f"{path}: {what} pair id {pid} pairs image {id1} with itself")
     if cols != 2:
         raise InputError(f"{path}: {what} of pair ({id1}, {id2}) have {cols} columns, expected 2")
     m = _blob(data, np.uint32, rows, cols, f"{what} of pair ({id1}, {id2})", path).astype(np.int64)

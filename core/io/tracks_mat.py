@@ -25,11 +25,32 @@ from ..graph.tracks import Tracks
 from ..graph.viewgraph import ViewGraph
 
 
-def _load(path: Path) -> dict:
+def _loadmat(path: str) -> dict:
     import scipy.io
 
+    return {k: v for k, v in scipy.io.loadmat(path).items() if not k.startswith("__")}
+
+
+def _load(path: Path) -> dict:
+    """The file's variables, read by scipy in a child process.
+
+    scipy's MATLAB reader can die with a segmentation fault on a damaged file
+    (found by tests/fuzz); in a child, that costs the child, not the GUI or
+    the run. A fork server keeps the per-file cost to milliseconds.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+    ctx = multiprocessing.get_context(method)
+    if method == "forkserver":
+        ctx.set_forkserver_preload(["scipy.io"])  # takes effect when the server starts, once per process
     try:
-        return scipy.io.loadmat(str(path))
+        with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+            return pool.submit(_loadmat, str(path)).result()
+    except BrokenProcessPool:
+        raise InputError(f"{path}: not a MATLAB track file (the reader crashed on it: the file is damaged)") from None
     except Exception as e:
         raise InputError(f"{path}: not a MATLAB track file that scipy can read ({e})") from None
 
@@ -39,8 +60,9 @@ def _array(path: Path, data: dict, key: str) -> np.ndarray:
         found = ", ".join(k for k in data if not k.startswith("__")) or "nothing"
         raise InputError(f"{path}: no variable {key!r} (found {found})")
     a = data[key]
-    if not isinstance(a, np.ndarray) or a.ndim != 2 or not np.issubdtype(a.dtype, np.number):
-        raise InputError(f"{path}: {key} must be a numeric matrix")
+    if (not isinstance(a, np.ndarray) or a.ndim != 2 or not np.issubdtype(a.dtype, np.number)
+            or np.issubdtype(a.dtype, np.complexfloating)):
+        raise InputError(f"{path}: {key} must be a real numeric matrix")
     a = np.asarray(a, dtype=float)
     if not np.all(np.isfinite(a)):
         raise InputError(f"{path}: {key} holds NaN or Inf ({int(np.count_nonzero(~np.isfinite(a)))} entries)")
@@ -78,6 +100,7 @@ def read_tracks_mat(path: str | Path) -> tuple[ViewGraph, Tracks]:
     # a pair given only below the diagonal: block (j, i) = F_ij^T
     lower_only = ~measured[ii, jj]
     F[lower_only] = np.swapaxes(blocks[jj[lower_only], ii[lower_only]], -1, -2)
+    F = F / np.abs(F).max(axis=(1, 2), keepdims=True)  # first: the norm of tiny or huge blocks under/overflows
     F = F / np.linalg.norm(F, axis=(1, 2), keepdims=True)
     inliers = []
     for i, j in zip(ii, jj):
@@ -88,7 +111,7 @@ def read_tracks_mat(path: str | Path) -> tuple[ViewGraph, Tracks]:
     tracks = Tracks(track=track, image=image, keypoint=kp_of[image, track], xy=xy[image, track], n_tracks=n_tracks)
 
     extent = np.max(np.concatenate(keypoints), axis=0)
-    size = 16.0 * np.ceil((extent + 1.0) / 16.0)
+    size = np.maximum(16.0 * np.ceil((extent + 1.0) / 16.0), 16.0)  # at least 16: all coordinates may be negative
     graph = ViewGraph(
         names=[f"{path.stem}_{i:04d}" for i in range(n)],
         sizes=np.repeat(size[None], n, axis=0),
