@@ -108,7 +108,10 @@ def reconstruct(a) -> int:
     options = _options_from_args(a)
     progress = None if a.quiet else StageProgress()
     # the front end's cache lives in the output folder; work on a copy so a failed run leaves it as it was
-    work = Path(tempfile.mkdtemp(prefix=".linea-cache-", dir=out.parent if out.parent.exists() else None))
+    try:  # fails before any work when the output cannot be written (a file in the path, no permission)
+        work = Path(tempfile.mkdtemp(prefix=".linea-cache-", dir=out.parent if out.parent.exists() else None))
+    except OSError as e:
+        raise InputError(f"{out}: cannot write the output folder here ({e.strerror})") from None
     try:
         cache = work / pipeline.CACHE_FILES[0]
         for name in pipeline.CACHE_FILES:

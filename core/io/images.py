@@ -13,6 +13,7 @@ images without the tag, which is nearly all of them.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import re
 from dataclasses import dataclass, field
@@ -84,10 +85,20 @@ def _probe(path: Path) -> tuple[int, int]:
     return (h, w) if orientation in _TRANSPOSED else (w, h)
 
 
+def _digest(path: Path) -> bytes:
+    """BLAKE2 of the file's bytes: finds exact copies (re-encoded near-copies are caught later, by parallax)."""
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.digest()
+
+
 def list_images(folder: str | Path, min_images: int = MIN_IMAGES) -> ImageSet:
     """The JPEG/PNG/TIFF images of `folder` (any case of extension), naturally sorted.
 
-    Other files, and images that cannot be read, are skipped with a warning.
+    Other files, images that cannot be read and exact copies of an earlier
+    image are skipped with a warning.
     Raises InputError when the folder is missing or holds fewer than
     `min_images` usable images.
     """
@@ -96,6 +107,7 @@ def list_images(folder: str | Path, min_images: int = MIN_IMAGES) -> ImageSet:
         raise InputError(f"{folder}: not a folder")
     entries = sorted((p for p in folder.iterdir() if p.is_file()), key=lambda p: natural_key(p.name))
     names, paths, sizes, skipped = [], [], [], []
+    seen: dict[bytes, str] = {}
     others = [p.name for p in entries if p.suffix.lower() not in IMAGE_SUFFIXES]
     if others:
         shown = ", ".join(others[:10]) + (f" and {len(others) - 10} more" if len(others) > 10 else "")
@@ -112,6 +124,12 @@ def list_images(folder: str | Path, min_images: int = MIN_IMAGES) -> ImageSet:
             log.warning("%s: skipping unreadable image %s (%s)", folder, p.name, e)
             skipped.append(p.name)
             continue
+        digest = _digest(p)
+        if digest in seen:  # a copy adds no view, only a zero-baseline pair
+            log.warning("%s: skipping %s, a byte-for-byte copy of %s", folder, p.name, seen[digest])
+            skipped.append(p.name)
+            continue
+        seen[digest] = p.name
         names.append(p.name)
         paths.append(p)
         sizes.append(size)

@@ -1,6 +1,8 @@
 """Image folders: what is listed, in which order, and what is skipped with a warning."""
 
 import logging
+import shutil
+import zlib
 
 import numpy as np
 import pytest
@@ -11,9 +13,8 @@ from core.io.images import list_images, natural_key, read_image
 from io_scenes import data_path
 
 
-
 def _png(path, w=64, h=48, value=None):
-    rng = np.random.default_rng(len(str(path)))
+    rng = np.random.default_rng(zlib.crc32(str(path).encode()))  # distinct pixels per name
     a = rng.integers(0, 255, size=(h, w, 3), dtype=np.uint8) if value is None else np.full((h, w, 3), value, np.uint8)
     Image.fromarray(a).save(path)
     return a
@@ -48,6 +49,16 @@ def test_other_and_broken_files_are_skipped_with_a_warning_naming_them(tmp_path,
     text = caplog.text
     for name in ["notes.txt", "empty.jpg", "garbage.png", "truncated.png", "truncated.jpg"]:
         assert name in text and name in s.skipped
+
+
+def test_exact_copies_are_skipped_with_a_warning_naming_the_original(tmp_path, caplog):
+    for k in range(3):
+        _png(tmp_path / f"f{k}.png")
+    shutil.copy(tmp_path / "f1.png", tmp_path / "g copy.png")  # later in natural order
+    with caplog.at_level(logging.WARNING):
+        s = list_images(tmp_path)
+    assert s.names == ("f0.png", "f1.png", "f2.png") and s.skipped == ("g copy.png",)
+    assert "g copy.png" in caplog.text and "copy of f1.png" in caplog.text
 
 
 def test_too_few_or_no_images_is_a_one_line_input_error(tmp_path):
