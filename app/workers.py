@@ -244,7 +244,7 @@ class PipelineThread(QThread):
         if start <= 3:
             self._enter("recovery")
             t = time.perf_counter()
-            before = pipeline.run_recovery(inputs, averaged, o)
+            before = pipeline.run_recovery(inputs, averaged, o, self._progress, cancel)
             timings["recovery"] = time.perf_counter() - t
             n_reg = sum(m.n_registered for m in before)
             self.stage_finished.emit("recovery", timings["recovery"],

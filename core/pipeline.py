@@ -308,8 +308,9 @@ def run_averaging(inputs: Inputs, cover: TripletCover, options: PipelineOptions,
                            cancel=cancel)
 
 
-def run_recovery(inputs: Inputs, averaged: Averaged, options: PipelineOptions) -> list[Model]:
-    models = recover_models(inputs.graph, inputs.tracks, averaged, options.solver)
+def run_recovery(inputs: Inputs, averaged: Averaged, options: PipelineOptions, progress=None, cancel=None) -> list[Model]:
+    models = recover_models(inputs.graph, inputs.tracks, averaged, options.solver,
+                            progress=_stage_progress(progress, "recovery"), cancel=cancel)
     if not models:
         raise ReconstructionError("no group of 3 or more cameras could be stitched together")
     return models
@@ -416,7 +417,7 @@ def run(path: str | Path, options: PipelineOptions = PipelineOptions(), progress
     timings["averaging"] = time.perf_counter() - t
     _check(cancel)
     t = time.perf_counter()
-    before = run_recovery(inputs, averaged, options)
+    before = run_recovery(inputs, averaged, options, progress, cancel)
     timings["recovery"] = time.perf_counter() - t
     _check(cancel)
     t = time.perf_counter()

@@ -16,7 +16,7 @@ import numpy as np
 from .averaging.admm import AveragingOptions, AveragingResult, average
 from .averaging.nview import PairBlocks, hartley_normalisers, normalise_blocks
 from .averaging.virtual import VirtualCameras, build_virtual_cameras, choose_matches
-from .errors import InputError, ReconstructionError
+from .errors import Cancelled, InputError, ReconstructionError
 from .geometry import projection_from_pose, unit_frobenius
 from .graph.collinearity import triplet_epipoles
 from .graph.cover import CoverOptions, TripletCover, build_cover, measure_triplets, spanning_tree_union, triangles
@@ -190,12 +190,19 @@ def average_tensors(graph: ViewGraph, cover: TripletCover, virtual: VirtualCamer
 
 
 def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: SolverOptions = SolverOptions(),
-                   min_cameras: int = 3, timings: dict | None = None) -> list[Model]:
+                   min_cameras: int = 3, timings: dict | None = None, progress=None, cancel=None) -> list[Model]:
     """Cameras per triplet, stitched per connected component, then triangulated: one Model each.
 
     `timings`, if given, receives the seconds spent in triplet recovery and in stitching.
+    `progress(fraction, message)` hears of each phase; `cancel()` is checked between them.
     """
     import time
+
+    def phase(fraction: float, message: str):
+        if cancel is not None and cancel():
+            raise Cancelled("cancelled")
+        if progress is not None:
+            progress(fraction, message)
 
     t0 = time.perf_counter()
     use = np.flatnonzero(avg.recover)
@@ -203,6 +210,7 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
     n = graph.n_images
     N = avg.N
     real_tri = np.all(tri < n, axis=1)
+    phase(0.0, f"3-view matches of {len(tri)} triplets")
     owner, obs, xs = _triplet_corr(tracks, np.where(real_tri[:, None], tri, 0), N, options)
     keep = real_tri[owner]
     tri_corr = (owner[keep], xs[0][keep], xs[1][keep], xs[2][keep])
@@ -220,19 +228,23 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
             pR[len(graph.pairs):] = v.prior_R
             pt[len(graph.pairs):] = v.prior_t
             priors = (hp, pR, pt)
+        phase(0.1, f"cameras of {len(tri)} triplets")
         tc = recover_euclidean(Y, tri, col, (owner_p, xi, xj), tri_corr, priors)
     else:
+        phase(0.1, f"cameras of {len(tri)} triplets")
         tc = recover_projective(Y, tri, col, tri_corr)
     t1 = time.perf_counter()
+    phase(0.6, "stitching the triplets into one frame")
     parts = stitch(tc.triplets, Y.n, tc.quality, P=tc.P, R=tc.R, C=tc.C, min_cameras=1)
     if timings is not None:
         timings["recovery"] = t1 - t0
         timings["stitching"] = time.perf_counter() - t1
     models = []
-    for part in parts:
+    for k, part in enumerate(parts):
         real = part.cameras < n
         if real.sum() < min_cameras:
             continue
+        phase(0.8 + 0.2 * k / len(parts), f"triangulating the points of model {len(models) + 1}")
         models.append(_model_from_part(graph, tracks, avg, part, real))
     return models
 

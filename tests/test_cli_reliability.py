@@ -188,7 +188,7 @@ def test_ctrl_c_in_the_front_end(tmp_path, previous_output, stage):
     folder = kitti_frames(tmp_path, range(12))
     code, text, waited = interrupt_in(stage, [folder, "--calibration", CALIB, "--threads", "2"], previous_output)
     assert_interrupted(code, text, previous_output)
-    assert waited < 10, f"Ctrl-C took {waited:.1f} s to stop the {stage} stage"
+    assert waited < 5, f"Ctrl-C took {waited:.1f} s to stop the {stage} stage"
 
 
 @pytest.mark.slow
@@ -197,5 +197,4 @@ def test_ctrl_c_in_the_solver_and_refinement(previous_output, stage):
     tracks = data_path("gpsfm_tracks", "Dino 319.mat")
     code, text, waited = interrupt_in(stage, [tracks], previous_output)
     assert_interrupted(code, text, previous_output)
-    # pycolmap's bundle adjustment is one C++ call that sees Ctrl-C only when it returns
-    assert waited < (60 if stage == "bundle_adjustment" else 10), f"Ctrl-C took {waited:.1f} s in {stage}"
+    assert waited < 5, f"Ctrl-C took {waited:.1f} s in {stage}"

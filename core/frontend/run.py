@@ -72,9 +72,13 @@ _ONE_THREAD = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _init_worker():
+    import signal
+
     import cv2
 
     cv2.setNumThreads(1)
+    # Ctrl-C reaches the whole process group; the parent cancels the pool, a worker's traceback is noise
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 @contextlib.contextmanager

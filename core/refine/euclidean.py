@@ -22,6 +22,38 @@ from ..model import Model
 LOSSES = ("cauchy", "huber", "soft_l1", "trivial")
 
 
+def _run_cancellable(solve, token, cancel) -> None:
+    """Run Ceres on a worker thread so that the caller stays able to stop it.
+
+    The calling thread polls `cancel()` every 0.1 s and, being in Python
+    rather than inside one long C++ call, also receives Ctrl-C at once; both
+    cancel the token, which Ceres checks between iterations.
+    """
+    failure: list[BaseException] = []
+
+    def work():
+        try:
+            solve()
+        except BaseException as e:  # re-raised in the caller's thread
+            failure.append(e)
+
+    worker = threading.Thread(target=work, name="bundle-adjustment", daemon=True)
+    worker.start()
+    try:
+        while worker.is_alive():
+            worker.join(0.1)
+            if cancel is not None and cancel():
+                token.cancel()
+    except KeyboardInterrupt:
+        token.cancel()
+        worker.join()
+        raise
+    if token.is_cancelled or (failure and isinstance(failure[0], InterruptedError)):
+        raise Cancelled("bundle adjustment cancelled by the user")
+    if failure:
+        raise failure[0]
+
+
 def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool | None = None,
                   loss: str = "cauchy", loss_scale_px: float = 1.0, max_iterations: int = 100,
                   refine_principal_point: bool = False, num_threads: int = -1, cancel=None) -> Model:
@@ -58,26 +90,7 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
 
     before = model.mean_reprojection_error()
     token = pycolmap.CancellationToken()
-    stop = threading.Event()
-    watcher = None
-    if cancel is not None:
-        def watch():
-            while not stop.wait(0.1):
-                if cancel():
-                    token.cancel()
-                    return
-        watcher = threading.Thread(target=watch, daemon=True)
-        watcher.start()
-    try:
-        pycolmap.bundle_adjustment(rec, options, token)
-    except InterruptedError:
-        raise Cancelled("bundle adjustment cancelled by the user") from None
-    finally:
-        stop.set()
-        if watcher is not None:
-            watcher.join()
-    if token.is_cancelled:
-        raise Cancelled("bundle adjustment cancelled by the user")
+    _run_cancellable(lambda: pycolmap.bundle_adjustment(rec, options, token), token, cancel)
     out = from_pycolmap(rec, model)
     after = out.mean_reprojection_error()
     if not np.isfinite(after):

@@ -76,6 +76,21 @@ def test_cancel_stops_ceres():
     assert time.perf_counter() - start < 5.0
 
 
+def test_ctrl_c_stops_ceres_at_once():
+    """Ceres runs on a worker thread, so Ctrl-C (KeyboardInterrupt in the main thread) is not held back by C++."""
+    import _thread
+    import threading
+
+    m, _ = _model(n=20, n_points=8000, seed=6)
+    p = _perturb(m, seed=7, point_noise=0.3)
+    threading.Timer(0.3, _thread.interrupt_main).start()
+    start = time.perf_counter()
+    with pytest.raises(KeyboardInterrupt):
+        bundle_adjust(p, max_iterations=1000)
+    assert time.perf_counter() - start < 3.0
+    assert not [t for t in threading.enumerate() if t.name == "bundle-adjustment" and t.is_alive()]
+
+
 def test_per_image_focal_lengths():
     m, _ = _model(seed=8)
     p = _perturb(m, seed=9)
