@@ -23,9 +23,10 @@ from .graph.cover import CoverOptions, TripletCover, build_cover, measure_triple
 from .graph.tracks import Tracks, triplet_correspondences
 from .graph.viewgraph import ViewGraph, pair_correspondences
 from .model import Model
+from .recovery.positions import refine_positions
 from .recovery.stitch import Stitched, stitch
 from .recovery.triangulate import to_euclidean, triangulate
-from .refine.filtering import clean, observation_errors
+from .refine.filtering import clean, observation_errors, pixel_errors
 from .recovery.triplets import recover_euclidean, recover_projective
 
 METHODS = ("auto", "vc", "r4", "gpsfm", "gesfm")
@@ -39,6 +40,7 @@ class SolverOptions:
     max_pair_matches: int = 200  # 2-view inliers per pair used for cheirality
     max_triplet_matches: int = 300  # 3-view matches per triplet for the collinear parameter
     average_collinear_triplets: bool = True  # VC: also average the real collinear triplets
+    refine_positions: bool = True  # calibrated: re-solve the stitched centres from all tracks (recovery/positions.py)
     seed: int = 0
 
 
@@ -245,11 +247,12 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
         if real.sum() < min_cameras:
             continue
         phase(0.8 + 0.2 * k / len(parts), f"triangulating the points of model {len(models) + 1}")
-        models.append(_model_from_part(graph, tracks, avg, part, real))
+        models.append(_model_from_part(graph, tracks, avg, part, real, options.refine_positions))
     return models
 
 
-def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stitched, real: np.ndarray) -> Model:
+def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stitched, real: np.ndarray,
+                     refine_centres: bool = False) -> Model:
     n = graph.n_images
     ids = part.cameras[real]
     registered = np.zeros(n, bool)
@@ -265,11 +268,14 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
     else:
         P[ids] = np.linalg.inv(avg.N[ids]) @ part.P[real]
     t = tracks.restrict_images(registered, min_length=2)
-    Xh, _ = triangulate(P, t, registered, avg.N)
-    X = to_euclidean(Xh)
-    good = np.all(np.isfinite(X), axis=1)
-    t = t.select(good)
-    X = X[good]
+    t, X = _triangulated(P, t, registered, avg.N)
+    if refine_centres and avg.calibrated and len(ids) >= 3 and t.n_tracks:
+        C_new = _centres_from_tracks(K, R, C, ids, t, X)
+        P_new = P.copy()
+        P_new[ids] = projection_from_pose(K[ids], R[ids], C_new)
+        t_new, X_new = _triangulated(P_new, tracks.restrict_images(registered, min_length=2), registered, avg.N)
+        if np.median(pixel_errors(P_new, t_new, X_new)) < np.median(pixel_errors(P, t, X)):  # kept only when the tracks agree better with it (rotations far off: they do not)
+            C[ids], P, t, X = C_new, P_new, t_new, X_new
     info = {"triplets_stitched": int(len(part.triplets)), "tree_depth": int(part.depth.max()) if len(part.depth) else 0}
     if avg.virtual is not None:
         virt = part.cameras[~real]
@@ -281,6 +287,21 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
                   metric=avg.calibrated, info=info)
     # before BA the cameras are only approximate: keep generous thresholds, BA tightens them
     return clean(model, max_error_px=max(8.0, 3.0 * float(np.median(observation_errors(model, X)))) if len(X) else 8.0)
+
+
+def _triangulated(P: np.ndarray, t: Tracks, registered: np.ndarray, N: np.ndarray) -> tuple[Tracks, np.ndarray]:
+    """The tracks that triangulate to finite points, and those points."""
+    X = to_euclidean(triangulate(P, t, registered, N)[0])
+    good = np.all(np.isfinite(X), axis=1)
+    return t.select(good), X[good]
+
+
+def _centres_from_tracks(K, R, C, ids: np.ndarray, t: Tracks, X: np.ndarray) -> np.ndarray:
+    """The registered cameras' centres re-solved from all tracks with their rotations fixed."""
+    local = -np.ones(len(K), int)
+    local[ids] = np.arange(len(ids))
+    t_local = Tracks(t.track, local[t.image], t.keypoint, t.xy, t.n_tracks)
+    return refine_positions(R[ids], C[ids], K[ids], t_local, X)[0]
 
 
 def _track_colors(graph: ViewGraph, t: Tracks) -> np.ndarray | None:

@@ -8,6 +8,7 @@ child times the peer itself (wall time of the mapping call only).
 from __future__ import annotations
 
 import multiprocessing as mp
+import queue
 import tempfile
 import time
 from dataclasses import dataclass
@@ -91,10 +92,16 @@ def run_peer(peer: str, database: Path, images: Path | None, names: list[str], t
     q = ctx.Queue()
     p = ctx.Process(target=_child, args=(peer, str(database), str(images), list(names), q, seed))
     p.start()
-    try:
-        res = q.get(timeout=timeout_s)
-    except Exception:
-        res = None
+    res, deadline = None, time.monotonic() + timeout_s
+    while res is None and time.monotonic() < deadline:
+        try:
+            res = q.get(timeout=1.0)
+        except queue.Empty:
+            if not p.is_alive():  # died (a crash) without a result: no point in waiting on
+                try:
+                    res = q.get(timeout=1.0)
+                except queue.Empty:
+                    break
     p.join(5)
     if p.is_alive():
         p.terminate()

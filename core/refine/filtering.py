@@ -17,9 +17,13 @@ from ..recovery.triangulate import depths, to_euclidean, triangulate
 
 
 def observation_errors(model: Model, X: np.ndarray) -> np.ndarray:
-    t = model.tracks
+    return pixel_errors(model.P, model.tracks, X)
+
+
+def pixel_errors(P: np.ndarray, t, X: np.ndarray) -> np.ndarray:
+    """Reprojection error of every observation of `t` (inf where it cannot be projected)."""
     Xh = np.c_[X, np.ones(len(X))]
-    x = np.einsum("kij,kj->ki", model.P[t.image], Xh[t.track])
+    x = np.einsum("kij,kj->ki", P[t.image], Xh[t.track])
     with np.errstate(divide="ignore", invalid="ignore"):
         e = np.linalg.norm(x[:, :2] / x[:, 2:] - t.xy, axis=1)
     return np.where(np.isfinite(e), e, np.inf)

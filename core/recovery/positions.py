@@ -1,0 +1,112 @@
+"""Camera centres from known rotations and the tracks: the scale that long collinear chains lose.
+
+Stitching fixes the relative scale of neighbouring triplets from their own
+3-view matches only. Along a long, nearly straight sequence those ratios
+multiply, so their noise becomes a drift that bundle adjustment, being local,
+does not undo (measured: 100 KITTI-trajectory cameras, 0.5 px noise and 10 %
+outlier matches gave 11 m mean error before BA and 26 m after). Every track
+seen by many cameras ties the scale together, so here all centres C and
+points X are solved at once, with the averaged rotations held fixed:
+
+    minimise  sum_ij  w_ij |(I - v_ij v_ij^T)(X_j - C_i)|^2
+
+where v_ij is the world bearing of observation (i, j). With w_ij = 1 / d_ij^2
+(d the current depth) the residual is the angle between bearing and ray, and a
+Cauchy factor on that angle discounts wrong matches; the weights are updated
+from each solution (IRLS). The points are eliminated per point (3x3 blocks),
+leaving a sparse 3n x 3n camera system. The gauge: the first camera stays at
+the origin of the solve, and the distance from it to the farthest camera along
+their initial direction keeps its initial value (without it the minimum is
+all cameras at one point). Calibrated models only; the
+uncalibrated path has no rotations before the metric upgrade.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ..graph.tracks import Tracks
+
+
+def world_bearings(R: np.ndarray, K: np.ndarray, tracks: Tracks) -> np.ndarray:
+    """Unit directions, in the world frame, of every observation."""
+    i = tracks.image
+    x = np.c_[tracks.xy, np.ones(len(i))]
+    ray = np.einsum("kij,kj->ki", np.linalg.inv(K)[i], x)
+    ray = np.einsum("kji,kj->ki", R[i], ray)  # R^T ray: camera to world
+    return ray / np.linalg.norm(ray, axis=1, keepdims=True)
+
+
+def _block_sparse(rows: np.ndarray, cols: np.ndarray, blocks: np.ndarray, shape: tuple[int, int]) -> sp.csr_matrix:
+    """A sparse matrix from 3x3 blocks placed at block rows/cols (duplicates add up)."""
+    r = (3 * rows[:, None, None] + np.arange(3)[None, :, None]).repeat(3, axis=2)
+    c = (3 * cols[:, None, None] + np.arange(3)[None, None, :]).repeat(3, axis=1)
+    return sp.csr_matrix((blocks.ravel(), (r.ravel(), c.ravel())), shape=shape)
+
+
+def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks, X: np.ndarray,
+                     iterations: int = 20, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (n, 3) and points (n_tracks, 3) of cameras with fixed rotations, from the tracks.
+
+    `C` and `X` are the starting values (they set the depth weights and the
+    gauge). Observations of tracks seen once are ignored. The solve minimises
+    an angle, not a reprojection error, and a chain of cameras with too few
+    shared points can collapse in it: callers keep the result only when the
+    tracks reproject better (solver._model_from_part does).
+    """
+    n, N = len(C), tracks.n_tracks
+    seen_twice = tracks.lengths[tracks.track] >= 2
+    i, j = tracks.image[seen_twice], tracks.track[seen_twice]
+    v = world_bearings(R, K, tracks)[seen_twice]
+    proj = np.eye(3)[None] - v[:, :, None] * v[:, None, :]  # (obs, 3, 3): removes the bearing direction
+    origin = C[0].copy()
+    C, X = C - origin, X - origin
+    far = int(np.argmax(np.linalg.norm(C, axis=1)))
+    D = float(np.linalg.norm(C[far]))
+    if D == 0.0 or len(i) == 0:
+        return C + origin, X + origin
+    free = np.repeat(np.arange(n) != 0, 3)  # camera 0 stays at the origin
+    a = np.zeros(3 * n)
+    a[3 * far: 3 * far + 3] = C[far] / D
+    a = a[free]
+    unseen = np.bincount(j, minlength=N) == 0
+    for _ in range(iterations):
+        ray = X[j] - C[i]
+        d = np.linalg.norm(ray, axis=1)
+        scale = float(np.median(d[np.isfinite(d)])) if np.isfinite(d).any() else 1.0
+        d = np.where(np.isfinite(d), d, scale)
+        angle = np.arccos(np.clip(np.nan_to_num(np.einsum("ki,ki->k", ray, v) / d, nan=-1.0), -1.0, 1.0))
+        sigma = max(3.0 * float(np.median(angle)), 1e-9)
+        # 1/d^2 turns the residual into an angle (capped: a camera must not win weight by closing in on
+        # a wrong point); the Cauchy factor discounts wrong matches
+        w = 1.0 / (np.maximum(d, 0.1 * scale) ** 2 * (1.0 + (angle / sigma) ** 2))
+        Q = w[:, None, None] * proj
+        # normal equations [[Hcc, Hcx], [Hxc, Hxx]]; a faint pull mu towards the current points keeps
+        # the depth of nearly parallel rays (points near the epipole of forward motion) finite
+        Hxx = np.zeros((N, 3, 3))
+        np.add.at(Hxx, j, Q)
+        mu = 1e-9 * float(np.mean(np.trace(Hxx, axis1=1, axis2=2)))
+        Hxx += mu * np.eye(3)
+        Hxx_inv = np.linalg.inv(Hxx)
+        pull = mu * np.nan_to_num(X)
+        Hcx = _block_sparse(i, j, -Q, (3 * n, 3 * N))
+        Hinv = _block_sparse(np.arange(N), np.arange(N), Hxx_inv, (3 * N, 3 * N))
+        S = _block_sparse(i, i, Q, (3 * n, 3 * n)) - Hcx @ Hinv @ Hcx.T
+        eps = 1e-9 * float(S.diagonal().mean())  # the same faint pull for cameras left without observations
+        S = S + eps * sp.identity(3 * n)
+        b = eps * C.ravel() - Hcx @ (Hinv @ pull.ravel())
+        lu = spla.splu(sp.csc_matrix(S[free][:, free]))
+        # minimise c^T S c - 2 b^T c subject to a^T c = D
+        y_a, y_b = lu.solve(a), lu.solve(b[free])
+        c = np.zeros(3 * n)
+        c[free] = y_b + (D - a @ y_b) / (a @ y_a) * y_a
+        c = c.reshape(n, 3)
+        X_new = np.einsum("kij,kj->ki", Hxx_inv, pull - (Hcx.T @ c.ravel()).reshape(N, 3))
+        X_new[unseen] = X[unseen]
+        change = np.linalg.norm(c - C) / max(np.linalg.norm(C), 1e-12)
+        C, X = c, X_new
+        if change < tol:
+            break
+    return C + origin, X + origin
