@@ -40,7 +40,7 @@ class SolverOptions:
     max_pair_matches: int = 200  # 2-view inliers per pair used for cheirality
     max_triplet_matches: int = 300  # 3-view matches per triplet for the collinear parameter
     average_collinear_triplets: bool = True  # VC: also average the real collinear triplets
-    refine_positions: bool = True  # calibrated: re-solve the stitched centres from all tracks (recovery/positions.py)
+    refine_positions: bool = True  # VC/GESFM: re-solve the stitched centres from all tracks (recovery/positions.py)
     seed: int = 0
 
 
@@ -269,7 +269,8 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
         P[ids] = np.linalg.inv(avg.N[ids]) @ part.P[real]
     t = tracks.restrict_images(registered, min_length=2)
     t, X = _triangulated(P, t, registered, avg.N)
-    if refine_centres and avg.calibrated and len(ids) >= 3 and t.n_tracks:
+    # not after R4: its rotations assume one exact line and are the weaker (KITTI 06: 0.02 -> 0.04 m with it)
+    if refine_centres and avg.method == "gesfm" and len(ids) >= 3 and t.n_tracks:
         C_new = _centres_from_tracks(K, R, C, ids, t, X)
         P_new = P.copy()
         P_new[ids] = projection_from_pose(K[ids], R[ids], C_new)

@@ -47,7 +47,7 @@ def _block_sparse(rows: np.ndarray, cols: np.ndarray, blocks: np.ndarray, shape:
 
 
 def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks, X: np.ndarray,
-                     iterations: int = 20, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+                     iterations: int = 10, tol: float = 1e-8) -> tuple[np.ndarray, np.ndarray]:
     """Centres (n, 3) and points (n_tracks, 3) of cameras with fixed rotations, from the tracks.
 
     `C` and `X` are the starting values (they set the depth weights and the
