@@ -309,7 +309,11 @@ def stitch(triplets: np.ndarray, n: int, quality: np.ndarray, P: np.ndarray | No
             T[child] = _projective_edge(Pl[child][rows, pos_c], Pl[parent[child]][rows, pos_p])
     T = _compose_to_root(parent, T, normalise=not euclidean)
     out = []
-    for lab in np.unique(labels):
+    if euclidean:  # a degenerate edge (its shared centres coincide) has scale 0: drop what hangs on it
+        det = np.linalg.det(T[:, :3, :3])
+        placed = np.isfinite(det) & (det > 1e-30 * np.median(np.abs(det[np.isfinite(det)]) + 1e-300))
+        labels = np.where(placed, labels, -1)
+    for lab in np.unique(labels[labels >= 0]):
         members = np.flatnonzero(labels == lab)
         cams = tri[members].ravel()
         if len(np.unique(cams)) < min_cameras:
