@@ -96,6 +96,17 @@ def add_parser(sub):
     p.set_defaults(func=main)
 
 
+def _scaling_plots(out: Path, rows: list[dict]) -> None:
+    sizes = sorted({r["n"] for r in rows})
+    series_t, series_e = {}, {}
+    for label in ("Linea VC", "GLOMAP"):
+        rs = [next(r for r in rows if r["n"] == n and r["method"] == label) for n in sizes]
+        series_t[label] = (sizes, [r.get("seconds", np.nan) for r in rs])
+        series_e[label] = (sizes, [r.get("position_error", np.nan) for r in rs])
+    plot(out / "scaling_time.png", series_t, "cameras", "time (s)", "Time against n (log-log)", loglog=True)
+    plot(out / "scaling_error.png", series_e, "cameras", "mean position error (m)", "Error against n", loglog=True)
+
+
 def main(a) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -112,6 +123,7 @@ def main(a) -> int:
         print(f"\n### {name}: {cfg['scene']['n_cameras']} cameras, {cfg['scene']['n_points']} points, "
               f"{cfg['noise']} px noise, {int(100 * cfg['outliers'])} % outlier matches (mean baseline {base:.2f} m)\n")
         print(markdown_table(rows, COLUMNS), flush=True)
+    write_json(out / "results.json", results)
     if a.sizes:
         print("\n### scaling: Linea VC against GLOMAP on KITTI trajectories\n")
         for n in a.sizes:
@@ -122,14 +134,7 @@ def main(a) -> int:
                 r["n"] = n
             results["scaling"].extend(rows)
             print(markdown_table(rows, [("n", "n", 0)] + COLUMNS), flush=True)
-        sizes = sorted({r["n"] for r in results["scaling"]})
-        series_t, series_e = {}, {}
-        for label in ("Linea VC", "GLOMAP"):
-            rs = [next(r for r in results["scaling"] if r["n"] == n and r["method"] == label) for n in sizes]
-            series_t[label] = (sizes, [r.get("seconds", np.nan) for r in rs])
-            series_e[label] = (sizes, [r.get("position_error", np.nan) for r in rs])
-        plot(out / "scaling_time.png", series_t, "cameras", "time (s)", "Time against n (log-log)", loglog=True)
-        plot(out / "scaling_error.png", series_e, "cameras", "mean position error (m)", "Error against n", loglog=True)
-    write_json(out / "results.json", results)
+            _scaling_plots(out, results["scaling"])  # after every size: a long sweep cut short keeps what it measured
+            write_json(out / "results.json", results)
     print(f"\nresults: {out / 'results.json'}")
     return 0
