@@ -1,0 +1,68 @@
+"""Each `linea benchmark` subcommand runs end to end on a tiny input and writes what it promises.
+
+These are smoke tests, not benchmarks: one size, one short sub-sequence, one repeat.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import data_path
+
+
+def bench(*args):
+    p = subprocess.run([sys.executable, "-m", "core.cli", "benchmark", *map(str, args)],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "Traceback" not in p.stderr
+    return p.stdout
+
+
+def test_averaging(tmp_path):
+    out = bench("averaging", "--sizes", 20, "--methods", "r4", "--repeats", 1, "--json", tmp_path / "a.json")
+    rows = json.loads((tmp_path / "a.json").read_text())
+    assert len(rows) == 1 and rows[0]["n"] == 20 and rows[0]["method"] == "r4"
+    assert "| r4 | 20 |" in out
+
+
+@pytest.mark.slow
+def test_synthetic_with_glomap(tmp_path):
+    out = bench("synthetic", "--scenes", "kitti", "--sizes", 20, "--repeats", 1, "--out", tmp_path)
+    r = json.loads((tmp_path / "results.json").read_text())
+    methods = [row["method"] for row in r["scenes"]["kitti"]["rows"]]
+    assert methods == ["Linea VC", "Linea R4", "Linea GESFM", "GLOMAP"]
+    assert [row["method"] for row in r["scaling"]] == ["Linea VC", "GLOMAP"]
+    assert (tmp_path / "scaling_time.png").stat().st_size > 1000
+    assert "err / GLOMAP" in out
+
+
+@pytest.mark.slow
+def test_kitti_one_short_subsequence(tmp_path):
+    bench("kitti", data_path("kitti06_frames000-050"), "--sizes", 5, "--max-subsequences", 1, "--repeats", 1,
+          "--out", tmp_path)
+    text = (tmp_path / "results.json").read_text()
+    for method in ("Linea VC", "Linea R4", "GLOMAP", "COLMAP incremental"):
+        assert method in text
+
+
+def test_tracks_house(tmp_path):
+    out = bench("tracks", data_path("gpsfm_tracks", "House.mat"), "--repeats", 1, "--out", tmp_path)
+    rows = json.loads((tmp_path / "results.json").read_text())
+    assert {r["method"] for r in rows} >= {"Linea VC", "Linea GPSFM"}
+    assert all(r["dataset"] == "House" and r["paper_px"] == 0.34 for r in rows)
+    assert "| House |" in out
+
+
+@pytest.mark.slow
+def test_scale_images_and_tracks(tmp_path):
+    out = bench("scale", "--images", 8, "--cameras", 30, 45, "--threads", 1, "--out", tmp_path)
+    r = json.loads((tmp_path / "results.json").read_text())
+    assert [row["input"] for row in r["rows"]] == ["image folder", "tracks", "tracks"]
+    image_row = r["rows"][0]
+    assert image_row["registered_fraction"] == 1.0 and image_row["features_s"] > 0 and image_row["peak_mb"] > 50
+    assert set(r["growth_exponents"]) <= {"cover", "averaging", "recovery", "bundle_adjustment"}
+    assert "growth exponent" in out
