@@ -143,7 +143,8 @@ def run_images(n: int, seed: int, threads: int, workdir: Path) -> dict:
                               frontend=replace(PipelineOptions().frontend, threads=threads))
     with StageMonitor() as mon:
         result = pipeline.run(images, options, progress=mon.progress, cache=workdir / "database.db")
-    return _row("image folder", n, result.timings, mon.peak, result.models[0], scene, {"render_s": render_s})
+    return _row("image folder", n, result.timings, mon.peak, result.models[0], scene,
+                {"render_s": render_s, "method": result.method})
 
 
 def run_tracks(n: int, seed: int) -> dict:
@@ -185,7 +186,7 @@ def growth(rows: list[dict]) -> dict[str, float]:
     return out
 
 
-COLUMNS = [("input", "input", 0), ("n", "cameras", 0)] + [
+COLUMNS = [("input", "input", 0), ("n", "cameras", 0), ("method", "auto picked", 0)] + [
     (f"{s}_s", f"{s.replace('bundle_adjustment', 'BA')} s", 2) for s in STAGES] + [
     ("total_s", "total s", 1), ("peak_mb", "peak MiB", 0), ("registered_fraction", "registered", 2),
     ("position_error", "pos. err. (m)", 3)]
