@@ -146,7 +146,9 @@ def interrupt_in(stage: str, args: list, out: Path, timeout: float = 240) -> tup
     """Run the CLI, press Ctrl-C (SIGINT to its process group, as a terminal does) once `stage` reports."""
     proc = subprocess.Popen([sys.executable, "-m", "core.cli", "reconstruct", *map(str, args), "--out", str(out),
                              "--overwrite"], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
-                            start_new_session=True)
+                            start_new_session=True,
+                            # a shell running us in the background may ignore SIGINT; a terminal user does not
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     lines = []
     try:
         for line in proc.stderr:

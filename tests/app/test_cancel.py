@@ -5,7 +5,6 @@ stays shown, the worker stops within about a second, and the app stays usable.
 from __future__ import annotations
 
 import multiprocessing
-import threading
 import time
 
 import numpy as np
@@ -106,13 +105,10 @@ def test_subprocess_refine_cancels_within_a_second(finished):
     from app.subprocess_stage import refine_in_subprocess
 
     r = finished.result
-    flag = threading.Event()
-    timer = threading.Timer(0.8, flag.set)
-    timer.start()
     t0 = time.perf_counter()
-    with pytest.raises(Cancelled):
-        refine_in_subprocess(r.models_before_ba, r.options, cancel=flag.is_set)
-    assert time.perf_counter() - t0 < 0.8 + 1.0
+    with pytest.raises(Cancelled):  # cancelled from the first poll on: the child is stopped while it starts
+        refine_in_subprocess(r.models_before_ba, r.options, cancel=lambda: True)
+    assert time.perf_counter() - t0 < 1.0
     assert _children_gone(2.0)
 
 

@@ -81,12 +81,18 @@ def test_ctrl_c_stops_ceres_at_once():
     import _thread
     import threading
 
+    import signal
+
     m, _ = _model(n=20, n_points=8000, seed=6)
     p = _perturb(m, seed=7, point_noise=0.3)
+    saved = signal.signal(signal.SIGINT, signal.default_int_handler)  # ignored when run in the background
     threading.Timer(0.3, _thread.interrupt_main).start()
     start = time.perf_counter()
-    with pytest.raises(KeyboardInterrupt):
-        bundle_adjust(p, max_iterations=1000)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            bundle_adjust(p, max_iterations=1000)
+    finally:
+        signal.signal(signal.SIGINT, saved)
     assert time.perf_counter() - start < 3.0
     assert not [t for t in threading.enumerate() if t.name == "bundle-adjustment" and t.is_alive()]
 
