@@ -134,3 +134,22 @@ def test_drop_a_wrong_file_and_then_a_folder(window, tmp_path, sample6):
     _drop(window, sample6)
     assert wait_until(lambda: window.input_path == sample6.resolve(), 3)
     assert window.settings.calibration_source() == "file"  # calib.txt found in the dropped folder
+
+
+def test_a_crash_inside_a_stage_is_an_error_dialog_and_the_window_stays_usable(window, sample6, monkeypatch):
+    """A bug (not bad input) in a worker thread: an "Internal error" box, the details in the log, a usable window."""
+    from core import pipeline
+
+    def broken(*args, **kwargs):
+        raise ZeroDivisionError("a bug in the cover stage")
+
+    assert window.open_path(sample6)
+    monkeypatch.setattr(pipeline, "make_cover", broken)
+    assert _run_and_wait(window) == "failed"
+    box = _box(window)
+    assert box.windowTitle() == "Internal error" and "a bug in the cover stage" in box.text()
+    assert "ZeroDivisionError" in window.log_panel.plain_text()
+    box.done(0)
+    monkeypatch.undo()
+    assert window.act_run.isEnabled() and not window.is_running()
+    assert _run_and_wait(window) == "done" and window.result is not None  # and it still works
