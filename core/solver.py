@@ -275,7 +275,8 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
         P_new = P.copy()
         P_new[ids] = projection_from_pose(K[ids], R[ids], C_new)
         t_new, X_new = _triangulated(P_new, tracks.restrict_images(registered, min_length=2), registered, avg.N)
-        if np.median(pixel_errors(P_new, t_new, X_new)) < np.median(pixel_errors(P, t, X)):  # kept only when the tracks agree better with it (rotations far off: they do not)
+        # kept only when the tracks agree better with it (with rotations far off, they do not)
+        if np.median(pixel_errors(P_new, t_new, X_new)) < np.median(pixel_errors(P, t, X)):
             C[ids], P, t, X = C_new, P_new, t_new, X_new
     info = {"triplets_stitched": int(len(part.triplets)), "tree_depth": int(part.depth.max()) if len(part.depth) else 0}
     if avg.virtual is not None:
