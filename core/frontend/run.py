@@ -78,7 +78,24 @@ def _init_worker():
 
     cv2.setNumThreads(1)
     # Ctrl-C reaches the whole process group; the parent cancels the pool, a worker's traceback is noise
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # already so when spawned under _sigint_ignored
+
+
+@contextlib.contextmanager
+def _sigint_ignored():
+    """SIGINT ignored for the moment a worker is spawned (it inherits that, and a worker that is
+    still importing when Ctrl-C arrives would print a traceback); the parent handles Ctrl-C."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():  # GUI worker threads: no signals here
+        yield
+        return
+    saved = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, saved)
 
 
 @contextlib.contextmanager
@@ -139,7 +156,8 @@ def parallel_map(fn, args_list: list[tuple], threads: int = 1, progress: Progres
                     nxt = next(items, None)
                     if nxt is None:
                         break
-                    pending[ex.submit(fn, *nxt[1])] = nxt[0]
+                    with _sigint_ignored():  # a worker may be spawned here: it starts deaf to Ctrl-C
+                        pending[ex.submit(fn, *nxt[1])] = nxt[0]
                 if not pending:
                     break
                 finished, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)

@@ -136,14 +136,17 @@ def test_drop_a_wrong_file_and_then_a_folder(window, tmp_path, sample6):
     assert window.settings.calibration_source() == "file"  # calib.txt found in the dropped folder
 
 
-def test_a_crash_inside_a_stage_is_an_error_dialog_and_the_window_stays_usable(window, sample6, monkeypatch):
+def test_a_crash_inside_a_stage_is_an_error_dialog_and_the_window_stays_usable(window, tmp_path, monkeypatch):
     """A bug (not bad input) in a worker thread: an "Internal error" box, the details in the log, a usable window."""
+    from app_helpers import copy_sample
+
     from core import pipeline
 
     def broken(*args, **kwargs):
         raise ZeroDivisionError("a bug in the cover stage")
 
-    assert window.open_path(sample6)
+    # its own folder: a result left in the shared sample's cache would let later tests skip stages
+    assert window.open_path(copy_sample(tmp_path / "own"))
     monkeypatch.setattr(pipeline, "make_cover", broken)
     assert _run_and_wait(window) == "failed"
     box = _box(window)
