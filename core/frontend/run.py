@@ -36,6 +36,7 @@ from .features import FeatureOptions, Features, extract_features
 from .matching import MatchOptions, match_descriptors
 from .pairing import PAIRINGS, make_pairs
 from .twoview import estimate_pair
+from .worker_init import init_worker
 
 log = logging.getLogger(__name__)
 
@@ -69,33 +70,6 @@ class FrontendOptions:
 
 
 _ONE_THREAD = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
-def _init_worker():
-    import signal
-
-    import cv2
-
-    cv2.setNumThreads(1)
-    # Ctrl-C reaches the whole process group; the parent cancels the pool, a worker's traceback is noise
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # already so when spawned under _sigint_ignored
-
-
-@contextlib.contextmanager
-def _sigint_ignored():
-    """SIGINT ignored for the moment a worker is spawned (it inherits that, and a worker that is
-    still importing when Ctrl-C arrives would print a traceback); the parent handles Ctrl-C."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():  # GUI worker threads: no signals here
-        yield
-        return
-    saved = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, saved)
 
 
 @contextlib.contextmanager
@@ -147,7 +121,7 @@ def parallel_map(fn, args_list: list[tuple], threads: int = 1, progress: Progres
             report()
         return out
     ctx = multiprocessing.get_context("spawn")
-    with _single_threaded_children(), ProcessPoolExecutor(max_workers=threads, mp_context=ctx, initializer=_init_worker) as ex:
+    with _single_threaded_children(), ProcessPoolExecutor(max_workers=threads, mp_context=ctx, initializer=init_worker) as ex:
         pending = {}
         items = iter(enumerate(args_list))
         try:
@@ -156,8 +130,7 @@ def parallel_map(fn, args_list: list[tuple], threads: int = 1, progress: Progres
                     nxt = next(items, None)
                     if nxt is None:
                         break
-                    with _sigint_ignored():  # a worker may be spawned here: it starts deaf to Ctrl-C
-                        pending[ex.submit(fn, *nxt[1])] = nxt[0]
+                    pending[ex.submit(fn, *nxt[1])] = nxt[0]
                 if not pending:
                     break
                 finished, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
