@@ -24,7 +24,21 @@ def qcolor(c: str, alpha: int = 255) -> QColor:
     return q
 
 
-class NodeItem(QGraphicsEllipseItem):
+class _HoverRestyle:
+    """Nodes and edges both redraw themselves when the pointer enters or leaves them."""
+
+    def hoverEnterEvent(self, e):
+        self._hover = True
+        self._restyle()
+        super().hoverEnterEvent(e)
+
+    def hoverLeaveEvent(self, e):
+        self._hover = False
+        self._restyle()
+        super().hoverLeaveEvent(e)
+
+
+class NodeItem(_HoverRestyle, QGraphicsEllipseItem):
     """A round node of fixed pixel size with an optional label; `key` says what it stands for."""
 
     def __init__(self, key, radius: float, color: str, label: str = "", alpha: int = 255, tooltip: str = "",
@@ -113,18 +127,8 @@ class NodeItem(QGraphicsEllipseItem):
         else:
             painter.drawEllipse(QRectF(-r, -r, 2 * r, 2 * r))
 
-    def hoverEnterEvent(self, e):
-        self._hover = True
-        self._restyle()
-        super().hoverEnterEvent(e)
 
-    def hoverLeaveEvent(self, e):
-        self._hover = False
-        self._restyle()
-        super().hoverLeaveEvent(e)
-
-
-class EdgeItem(QGraphicsPathItem):
+class EdgeItem(_HoverRestyle, QGraphicsPathItem):
     """A straight or bent edge with a cosmetic pen and a wide invisible hover band (thin edges stay easy to hover).
 
     `bend` moves the midpoint of the curve sideways (scene units, to the left of p -> q), so the many
@@ -196,16 +200,6 @@ class EdgeItem(QGraphicsPathItem):
         s = QPainterPathStroker()
         s.setWidth(10.0 / view_scale)  # 10 px wide hover band whatever the zoom
         return s.createStroke(self.path())
-
-    def hoverEnterEvent(self, e):
-        self._hover = True
-        self._restyle()
-        super().hoverEnterEvent(e)
-
-    def hoverLeaveEvent(self, e):
-        self._hover = False
-        self._restyle()
-        super().hoverLeaveEvent(e)
 
 
 class GraphCanvas(QGraphicsView):
