@@ -17,6 +17,12 @@ one batch and composed towards the root by pointer jumping (log depth
 batched products), not by a Python walk over the triplets. Every triplet that holds a camera then gives an estimate of it in the common
 frame; the camera takes the mean of the estimates that agree with their
 median, so that one badly recovered triplet cannot misplace it.
+
+Euclidean components are then solved jointly: first the scale of every
+triplet from all the baselines that triplets share (log-linear least
+squares), then all centres with those scales fixed. Solving scales and
+centres in one least-squares problem would be biased: a triplet's residual
+shrinks with its scale, so the solution shrinks away from the root.
 """
 
 from __future__ import annotations
@@ -24,8 +30,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, diags
 from scipy.sparse.csgraph import connected_components, shortest_path
+from scipy.sparse.linalg import splu
 
 from ..geometry import project_to_so3
 
@@ -209,54 +216,96 @@ def _consensus_weights(groups: np.ndarray, values: np.ndarray, quality: np.ndarr
     return ids, w
 
 
-def _joint_centres(cams, ids, Rot, scale, shift, local, init, weights, tri_of, root, rounds: int = 3):
+def _scale_averaging(tri: np.ndarray, local: np.ndarray, log_s0: np.ndarray, verified: np.ndarray,
+                     root: int, n: int, rounds: int = 5) -> np.ndarray:
+    """The log scale of every triplet's frame, from every baseline that two triplets share.
+
+    Two triplets that share two cameras see one baseline, so their scales
+    differ by the ratio of its local lengths: log s_t - log s_u = log l_u - log l_t.
+    Solving over all shared baselines at once (not only the tree's), with the
+    root fixed and Cauchy reweighting, averages the ratios' noise instead of
+    multiplying it along the tree's paths. The residual is a log, so no scale
+    is favoured over another.
+    """
+    u, v = triplet_adjacency(tri, n)
+    pos_u, pos_v = _shared(tri[u], tri[v])
+    rows = np.arange(len(u))[:, None]
+    l_u = np.linalg.norm(np.diff(local[u][rows, pos_u], axis=1)[:, 0], axis=1)
+    l_v = np.linalg.norm(np.diff(local[v][rows, pos_v], axis=1)[:, 0], axis=1)
+    ok = (l_u > 0) & (l_v > 0) & np.isfinite(l_u * l_v)
+    u, v = u[ok], v[ok]
+    obs = np.log(l_v[ok]) - np.log(l_u[ok])  # log s_u - log s_v
+    # a ratio that rests on tensors alone (no 3-view matches) still bridges, but is outvoted
+    w = np.where(verified[u] & verified[v], 1.0, 0.05)
+    m, e = len(tri), len(u)
+    A = coo_matrix((np.r_[np.ones(e), -np.ones(e)], (np.r_[np.arange(e), np.arange(e)], np.r_[u, v])),
+                   shape=(e, m)).tocsc()
+    free = np.flatnonzero(np.arange(m) != root)
+    b = obs - A[:, [root]].toarray()[:, 0] * log_s0[root]
+    A = A[:, free]
+    x = log_s0[free]
+    for _ in range(rounds):
+        N = (A.T @ diags(w) @ A).tocsc()
+        # a faint pull to the tree's value keeps a triplet that lost its only ratio in place
+        eps = 1e-9 * max(float(N.diagonal().max()), 1e-300)
+        x = splu(N + diags(np.full(len(free), eps))).solve(A.T @ (w * b) + eps * log_s0[free])
+        r = np.abs(A @ x - b)
+        sigma = max(1.4826 * float(np.median(r)), 1e-12)
+        w = np.where(verified[u] & verified[v], 1.0, 0.05) / (1.0 + (r / (3.0 * sigma)) ** 2)
+    out = log_s0.copy()
+    out[free] = x
+    return out
+
+
+def _joint_centres(cams, ids, Rot, shift, local, scale, init, weights, tri_of, root, rounds: int = 3):
     """All camera centres at once, by least squares over every triplet (Euclidean).
 
     Each triplet t maps its local centres c into the common frame with its
-    own scale s_t and shift u_t (its rotation is kept from the tree):
-    C_i = s_t Q_t c_tk + u_t. Solving for every C_i, s_t and u_t together,
-    with the root triplet fixed, spreads the error over all triplets instead
-    of accumulating it along the tree's paths, and Cauchy reweighting keeps
-    a bad triplet from pulling its cameras.
+    scale s_t (from _scale_averaging, held fixed here), its rotation from the
+    tree and its own shift u_t: C_i = s_t Q_t c_tk + u_t. Solving for every C_i
+    and u_t together, with the root triplet fixed, spreads the error over all
+    triplets instead of accumulating it along the tree's paths. Residuals are
+    divided by s_t, so each triplet counts in its own units, and Cauchy
+    reweighting keeps a bad triplet from pulling its cameras. The scales must
+    not be free here: with them free, every triplet's residual shrinks with its
+    scale, and the solution shrinks away from the root (measured: a 200-camera
+    sequence whose step lengths drifted by a factor of 4000).
     """
-    from scipy.sparse import coo_matrix, diags
-    from scipy.sparse.linalg import splu
-
     trip, tpos = np.unique(tri_of, return_inverse=True)
     m, n_c, k = len(trip), len(ids), len(cams)
     ci = np.searchsorted(ids, cams)
-    q = np.einsum("kij,kj->ki", Rot, local)  # Q_t c_tk
-    s_t = np.zeros(m)
-    u_t = np.zeros((m, 3))
-    s_t[tpos], u_t[tpos] = scale, shift
+    q = scale[:, None] * np.einsum("kij,kj->ki", Rot, local)  # s_t Q_t c_tk
     r_pos = int(np.searchsorted(trip, root))
     free = np.arange(m) != r_pos
     col_of = -np.ones(m, int)
     col_of[free] = np.arange(int(free.sum()))
-    n_free = int(free.sum())
     fr = free[tpos]
     rows, cols, vals = [], [], []
     for d in range(3):
         r = 3 * np.arange(k) + d
-        rows += [r, r[fr], r[fr]]
-        cols += [3 * ci + d, 3 * n_c + col_of[tpos[fr]], 3 * n_c + n_free + 3 * col_of[tpos[fr]] + d]
-        vals += [np.ones(k), -q[fr, d], -np.ones(int(fr.sum()))]
+        rows += [r, r[fr]]
+        cols += [3 * ci + d, 3 * n_c + 3 * col_of[tpos[fr]] + d]
+        vals += [np.ones(k), -np.ones(int(fr.sum()))]
     A = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                   shape=(3 * k, 3 * n_c + 4 * n_free)).tocsr()
-    b = np.where(fr[:, None], 0.0, s_t[r_pos] * q + u_t[r_pos]).ravel()
-    x = np.concatenate([init.ravel(), s_t[free], u_t[free].ravel()])
+                   shape=(3 * k, 3 * n_c + 3 * int(free.sum()))).tocsr()
+    root_shift = shift[np.flatnonzero(~fr)[0]] if (~fr).any() else np.zeros(3)
+    b = (q + np.where(fr[:, None], 0.0, root_shift)).ravel()
+    u0 = np.zeros((m, 3))
+    u0[tpos] = shift
+    x = np.concatenate([init.ravel(), u0[free].ravel()])
+    unit = 1.0 / np.maximum(scale, 1e-300) ** 2
     w = np.maximum(weights, 0.05)
     for _ in range(rounds):
         # sparse normal equations, solved directly: along a sequence the system is a long
         # chain whose condition number grows with its length, which iterative solvers dislike
         # (plus two steps of iterative refinement on the original rows, for full accuracy)
-        W3 = np.repeat(w, 3)
+        W3 = np.repeat(w * unit, 3)
         N = (A.T @ diags(W3) @ A).tocsc()
         N = N + diags(np.full(N.shape[0], 1e-13 * max(N.diagonal().max(), 1e-300)))
         lu = splu(N)
         for _ in range(3):
             x = x + lu.solve(A.T @ (W3 * (b - A @ x)))
-        e = np.linalg.norm((A @ x - b).reshape(k, 3), axis=1)
+        e = np.linalg.norm((A @ x - b).reshape(k, 3), axis=1) / np.maximum(scale, 1e-300)
         sigma = max(1.4826 * float(np.median(e)), 1e-300)
         w = 1.0 / (1.0 + (e / (3.0 * sigma)) ** 2)
     C = x[:3 * n_c].reshape(n_c, 3)
@@ -329,9 +378,12 @@ def stitch(triplets: np.ndarray, n: int, quality: np.ndarray, P: np.ndarray | No
             Cg = np.einsum("kij,kj->ki", Tm[:, :3, :3], Cl[tri_of, slot]) + Tm[:, :3, 3]
             ids, w = _consensus_weights(cams, Cg, q[tri_of], q[tri_of] < NO_MATCHES_PENALTY)
             Cm = _group_sum(cams, Cg * w[:, None], ids) / _group_sum(cams, w, ids)[:, None]
-            Cm = _joint_centres(cams, ids, Rot, scale, Tm[:, :3, 3], Cl[tri_of, slot], Cm, w, tri_of,
-                                root=members[np.argmin(depth[members])])
             Rm = project_to_so3(_group_sum(cams, (Rg * w[:, None, None]).reshape(-1, 9), ids).reshape(-1, 3, 3))
+            root = int(np.argmin(depth[members]))
+            log_s = _scale_averaging(tri[members], Cl[members], np.log(scale[::3]), q[members] < NO_MATCHES_PENALTY,
+                                     root, n)
+            Cm = _joint_centres(cams, ids, Rot, Tm[:, :3, 3], Cl[tri_of, slot], np.exp(np.repeat(log_s, 3)), Cm, w,
+                                tri_of, root=members[root])
             out.append(Stitched(ids, None, Rm, Cm, usable[members], depth[members]))
         else:
             Pg = P[usable][tri_of, slot] @ np.linalg.inv(Tm)
