@@ -23,9 +23,11 @@ from .graph.cover import CoverOptions, TripletCover, build_cover, measure_triple
 from .graph.tracks import Tracks, triplet_correspondences
 from .graph.viewgraph import ViewGraph, pair_correspondences
 from .model import Model
+from .recovery.euclidean import relative_poses
 from .recovery.positions import refine_positions
+from .recovery.rotations import average_rotations
 from .recovery.stitch import Stitched, stitch
-from .recovery.triangulate import to_euclidean, triangulate
+from .recovery.triangulate import depths, to_euclidean, triangulate
 from .refine.filtering import clean, observation_errors, pixel_errors
 from .recovery.triplets import recover_euclidean, recover_projective
 
@@ -40,7 +42,9 @@ class SolverOptions:
     max_pair_matches: int = 200  # 2-view inliers per pair used for cheirality
     max_triplet_matches: int = 300  # 3-view matches per triplet for the collinear parameter
     average_collinear_triplets: bool = True  # VC: also average the real collinear triplets
-    refine_positions: bool = True  # VC/GESFM: re-solve the stitched centres from all tracks (recovery/positions.py)
+    # calibrated: rotations re-averaged over every verified pair (recovery/rotations.py), then centres
+    # re-solved from all tracks (recovery/positions.py); kept when the tracks reproject better
+    refine_poses: bool = True
     seed: int = 0
 
 
@@ -217,8 +221,11 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
     keep = real_tri[owner]
     tri_corr = (owner[keep], xs[0][keep], xs[1][keep], xs[2][keep])
     Y = avg.result.Y
+    pair_rotations = None
     if avg.calibrated:
         owner_p, xi, xj = _pair_corr(graph, N, options)  # real pairs come first in Y
+        if options.refine_poses:
+            pair_rotations = _measured_rotations(graph, owner_p, xi, xj, options.cover.min_inliers)
         priors = None
         v = avg.virtual
         if v is not None and len(Y.pairs) > len(graph.pairs):
@@ -237,7 +244,11 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
         tc = recover_projective(Y, tri, col, tri_corr)
     t1 = time.perf_counter()
     phase(0.6, "stitching the triplets into one frame")
-    parts = stitch(tc.triplets, Y.n, tc.quality, P=tc.P, R=tc.R, C=tc.C, min_cameras=1)
+    rotations = None
+    if pair_rotations is not None:
+        def rotations(ids, R):
+            return _averaged_rotations(ids, R, *pair_rotations)
+    parts = stitch(tc.triplets, Y.n, tc.quality, P=tc.P, R=tc.R, C=tc.C, min_cameras=1, rotations=rotations)
     if timings is not None:
         timings["recovery"] = t1 - t0
         timings["stitching"] = time.perf_counter() - t1
@@ -247,12 +258,13 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
         if real.sum() < min_cameras:
             continue
         phase(0.8 + 0.2 * k / len(parts), f"triangulating the points of model {len(models) + 1}")
-        models.append(_model_from_part(graph, tracks, avg, part, real, options.refine_positions))
+        models.append(_model_from_part(graph, tracks, avg, part, real, pair_rotations is not None))
     return models
 
 
 def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stitched, real: np.ndarray,
                      refine_centres: bool = False) -> Model:
+    """One stitched component as a Model; with `refine_centres`, its centres re-solved from all tracks."""
     n = graph.n_images
     ids = part.cameras[real]
     registered = np.zeros(n, bool)
@@ -269,14 +281,13 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
         P[ids] = np.linalg.inv(avg.N[ids]) @ part.P[real]
     t = tracks.restrict_images(registered, min_length=2)
     t, X = _triangulated(P, t, registered, avg.N)
-    # not after R4: its rotations assume one exact line and are the weaker (KITTI 06: 0.02 -> 0.04 m with it)
-    if refine_centres and avg.method == "gesfm" and len(ids) >= 3 and t.n_tracks:
+    if refine_centres and len(ids) >= 3 and t.n_tracks:
         C_new = _centres_from_tracks(K, R, C, ids, t, X)
         P_new = P.copy()
         P_new[ids] = projection_from_pose(K[ids], R[ids], C_new)
         t_new, X_new = _triangulated(P_new, tracks.restrict_images(registered, min_length=2), registered, avg.N)
         # kept only when the tracks agree better with it (with rotations far off, they do not)
-        if np.median(pixel_errors(P_new, t_new, X_new)) < np.median(pixel_errors(P, t, X)):
+        if _fit(P_new, t_new, X_new) < _fit(P, t, X):
             C[ids], P, t, X = C_new, P_new, t_new, X_new
     info = {"triplets_stitched": int(len(part.triplets)), "tree_depth": int(part.depth.max()) if len(part.depth) else 0}
     if avg.virtual is not None:
@@ -291,11 +302,36 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
     return clean(model, max_error_px=max(8.0, 3.0 * float(np.median(observation_errors(model, X)))) if len(X) else 8.0)
 
 
+def _fit(P: np.ndarray, t: Tracks, X: np.ndarray) -> float:
+    """Median reprojection error of the tracks, an observation behind its camera counting as the worst.
+
+    Without the cheirality term a chain that collapsed and turned inside out in the centre solve
+    (which measures angles between lines, not rays) can look better than the right one.
+    """
+    err = pixel_errors(P, t, X)
+    err[depths(P, np.c_[X, np.ones(len(X))], t.image, t.track) <= 0] = np.inf
+    return float(np.median(err)) if len(err) else np.inf
+
+
 def _triangulated(P: np.ndarray, t: Tracks, registered: np.ndarray, N: np.ndarray) -> tuple[Tracks, np.ndarray]:
     """The tracks that triangulate to finite points, and those points."""
     X = to_euclidean(triangulate(P, t, registered, N)[0])
     good = np.all(np.isfinite(X), axis=1)
     return t.select(good), X[good]
+
+
+def _measured_rotations(graph: ViewGraph, owner, xi, xj, min_inliers: int):
+    """(i, j, R_ij) of every verified pair, R_ij = R_i R_j^T from its own essential matrix and cheirality."""
+    R, _, _ = relative_poses(unit_frobenius(graph.E), owner, xi, xj)
+    strong = graph.n_inliers >= min_inliers
+    return graph.pairs[strong, 0], graph.pairs[strong, 1], R[strong]
+
+
+def _averaged_rotations(ids: np.ndarray, R: np.ndarray, i: np.ndarray, j: np.ndarray, R_ij: np.ndarray) -> np.ndarray:
+    """Rotations of the nodes `ids` (sorted; virtual ones too), averaged over the image pairs among them, from R."""
+    pos = np.searchsorted(ids, np.c_[i, j])
+    both = np.all(ids[np.minimum(pos, len(ids) - 1)] == np.c_[i, j], axis=1)
+    return average_rotations(R, pos[both, 0], pos[both, 1], R_ij[both])[0]
 
 
 def _centres_from_tracks(K, R, C, ids: np.ndarray, t: Tracks, X: np.ndarray) -> np.ndarray:

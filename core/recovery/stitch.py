@@ -238,6 +238,8 @@ def _scale_averaging(tri: np.ndarray, local: np.ndarray, log_s0: np.ndarray, ver
     # a ratio that rests on tensors alone (no 3-view matches) still bridges, but is outvoted
     w = np.where(verified[u] & verified[v], 1.0, 0.05)
     m, e = len(tri), len(u)
+    if m == 1 or e == 0:
+        return log_s0
     A = coo_matrix((np.r_[np.ones(e), -np.ones(e)], (np.r_[np.arange(e), np.arange(e)], np.r_[u, v])),
                    shape=(e, m)).tocsc()
     free = np.flatnonzero(np.arange(m) != root)
@@ -329,11 +331,14 @@ def _compose_to_root(parent: np.ndarray, T: np.ndarray, normalise: bool) -> np.n
 
 
 def stitch(triplets: np.ndarray, n: int, quality: np.ndarray, P: np.ndarray | None = None,
-           R: np.ndarray | None = None, C: np.ndarray | None = None, min_cameras: int = 3) -> list[Stitched]:
+           R: np.ndarray | None = None, C: np.ndarray | None = None, min_cameras: int = 3,
+           rotations=None) -> list[Stitched]:
     """Stitch per-triplet cameras into one frame per connected component, largest first.
 
     Give P (m, 3, 3, 4) for projective triplets, or R (m, 3, 3, 3) and C (m, 3, 3)
     for Euclidean ones. Triplets with non-finite quality are left out.
+    `rotations(ids, R)`, if given, returns better rotations for a component's
+    cameras than the stitched ones R; its centres are then solved with them.
     """
     euclidean = P is None
     triplets = np.sort(np.asarray(triplets, int), axis=1)
@@ -379,6 +384,11 @@ def stitch(triplets: np.ndarray, n: int, quality: np.ndarray, P: np.ndarray | No
             ids, w = _consensus_weights(cams, Cg, q[tri_of], q[tri_of] < NO_MATCHES_PENALTY)
             Cm = _group_sum(cams, Cg * w[:, None], ids) / _group_sum(cams, w, ids)[:, None]
             Rm = project_to_so3(_group_sum(cams, (Rg * w[:, None, None]).reshape(-1, 9), ids).reshape(-1, 3, 3))
+            if rotations is not None:  # better rotations: each triplet's frame is fitted to them again
+                Rm = rotations(ids, Rm)
+                pos = np.searchsorted(ids, tri[members])
+                Q = project_to_so3(np.einsum("tkji,tkjl->til", Rm[pos], Rl[members]))  # sum_k R_k^T R_local,tk
+                Rot = np.repeat(Q, 3, axis=0)
             root = int(np.argmin(depth[members]))
             log_s = _scale_averaging(tri[members], Cl[members], np.log(scale[::3]), q[members] < NO_MATCHES_PENALTY,
                                      root, n)
