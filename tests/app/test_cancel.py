@@ -1,5 +1,6 @@
-"""Cancel: during matching and during bundle adjustment the window is idle at once, the last result
-stays shown, the worker stops within about a second, and the app stays usable.
+"""Cancel in every stage (features, matching, cover, averaging, recovery, bundle adjustment): the window
+is idle at once, the last result stays shown, the worker stops within about a second, nothing is left
+behind in the project folder, and the app stays usable.
 """
 
 from __future__ import annotations
@@ -124,3 +125,74 @@ def test_subprocess_refine_gives_the_in_process_answer(finished):
     for a, b in zip(got, want):
         assert np.array_equal(a.registered, b.registered)
         assert abs(a.mean_reprojection_error() - b.mean_reprojection_error()) < 1e-3
+
+
+def _files(folder) -> dict:
+    from pathlib import Path
+
+    return {p.relative_to(folder): p.stat().st_size for p in Path(folder).rglob("*") if p.is_file()}
+
+
+@pytest.mark.parametrize("stage,change", [
+    ("cover", lambda s: s.method.setCurrentIndex(s.method.findData("r4"))),  # a new method: from the cover on
+    ("averaging", lambda s: s.seed.setValue(s.seed.value() + 1)),  # a new seed: from averaging on
+    ("recovery", lambda s: s.seed.setValue(s.seed.value() + 2)),
+])
+def test_cancel_as_each_solver_stage_starts(own_window, stage, change):
+    """Cancelled the moment `stage` starts (not after a delay: these stages take well under a second on the
+    sample): the run ends cancelled, the shown result and the project folder stay as they were, and a
+    new run completes."""
+    w = own_window
+    old, before = w.result, _files(w.work_dir)
+    change(w.settings)
+    original = w._on_stage_started
+
+    def cancel_at(name):
+        original(name)
+        if name == stage and w.thread is not None:
+            w.cancel()
+
+    w._on_stage_started = cancel_at  # run() connects the worker to this attribute
+    try:
+        assert w.run()
+        thread = w.thread
+        assert wait_until(lambda: w.run_outcome, 60), f"the run never reached {stage}"
+    finally:
+        w._on_stage_started = original
+    assert w.run_outcome == "cancelled" and not w.is_running()
+    assert wait_until(lambda: not shiboken6.isValid(thread) or thread.isFinished(), 5.0), "the worker did not stop"
+    assert w.result is old and w.scene_view.result is old
+    assert _files(w.work_dir) == before  # nothing half-written, nothing left behind
+    assert _children_gone()
+    w.outcomes.clear()
+    assert w.run() and wait_until(lambda: w.outcomes, 180) and w.outcomes == ["done"], w.last_error
+    assert w.result is not old
+
+
+def test_cancel_as_feature_extraction_starts(themed_app, tmp_path):
+    """A folder never seen before: cancelled as features start, no result, no cache, and the app runs again."""
+    folder = copy_sample(tmp_path / "fresh")
+    w = make_window()
+    try:
+        assert w.open_path(folder)
+        original = w._on_stage_started
+
+        def cancel_at(name):
+            original(name)
+            if name == "features" and w.thread is not None:
+                w.cancel()
+
+        w._on_stage_started = cancel_at
+        assert w.run()
+        thread = w.thread
+        assert wait_until(lambda: w.run_outcome, 60)
+        w._on_stage_started = original
+        assert w.run_outcome == "cancelled" and w.result is None
+        assert wait_until(lambda: not shiboken6.isValid(thread) or thread.isFinished(), 10.0), "the worker did not stop"
+        assert _children_gone(5.0)
+        assert not [f for f in _files(w.work_dir) if f.suffix in (".db", ".tmp", ".part") or f.name.startswith(".")]
+        done = []
+        w.run_finished.connect(done.append)
+        assert w.run() and wait_until(lambda: done, 180) and done == ["done"], w.last_error
+    finally:
+        w.close()
