@@ -147,7 +147,7 @@ def run_images(n: int, seed: int, threads: int, workdir: Path) -> dict:
                 {"render_s": render_s, "method": result.method})
 
 
-def run_tracks(n: int, seed: int) -> dict:
+def run_tracks(n: int, seed: int, method: str = "auto") -> dict:
     from .. import pipeline
     from ..graph.tracks import build_tracks
     from ..synthetic import MeasureOptions, measure
@@ -156,7 +156,7 @@ def run_tracks(n: int, seed: int) -> dict:
     graph = measure(scene, MeasureOptions(noise_px=0.5, outlier_fraction=0.1, calibrated=True, seed=seed,
                                           max_pairs_per_image=8))
     inputs = Inputs("synthetic", Path("."), graph, build_tracks(graph), "ground-truth K")
-    options = PipelineOptions(seed=seed)
+    options = PipelineOptions(seed=seed, method=method)
     timings = {}
     with StageMonitor() as mon:
         def timed(stage, fn, *args):
@@ -186,7 +186,7 @@ def growth(rows: list[dict]) -> dict[str, float]:
     return out
 
 
-COLUMNS = [("input", "input", 0), ("n", "cameras", 0), ("method", "auto picked", 0)] + [
+COLUMNS = [("input", "input", 0), ("n", "cameras", 0), ("method", "method", 0)] + [
     (f"{s}_s", f"{s.replace('bundle_adjustment', 'BA')} s", 2) for s in STAGES] + [
     ("total_s", "total s", 1), ("peak_mb", "peak MiB", 0), ("registered_fraction", "registered", 2),
     ("position_error", "pos. err. (m)", 3)]
@@ -200,6 +200,8 @@ def add_parser(sub):
     p.add_argument("--images", type=int, default=300, help="frames in the rendered image folder (0: skip)")
     p.add_argument("--cameras", type=int, nargs="*", default=[250, 500, 1000, 2000], help="track-level scene sizes")
     p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="worker processes for the front end")
+    p.add_argument("--method", default="auto", choices=["auto", "vc", "r4", "gesfm"],
+                   help="method for the track-level scenes (one method keeps the growth exponents comparable)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="benchmark-scale", help="folder for results.json and the plot")
     p.set_defaults(func=main)
@@ -215,7 +217,7 @@ def main(a) -> int:
         print(markdown_table(rows[-1:], COLUMNS), flush=True)
     track_rows = []
     for n in a.cameras:
-        track_rows.append(run_tracks(n, a.seed))
+        track_rows.append(run_tracks(n, a.seed, a.method))
         print(markdown_table(track_rows[-1:], COLUMNS), flush=True)
     rows += track_rows
     print("\n### time per stage\n\n" + markdown_table(rows, COLUMNS))
@@ -223,6 +225,9 @@ def main(a) -> int:
     slopes = growth(track_rows) if len(track_rows) >= 2 else {}
     if slopes:
         print("\n### growth exponent (time ~ n^k, track-level scenes)\n")
+        picked = sorted({r["method"] for r in track_rows})
+        if len(picked) > 1:
+            print(f"(auto picked {', '.join(picked)} at different sizes, so these mix methods: give --method)\n")
         print("| stage | k |\n|---|---|\n" + "\n".join(f"| {s} | {k:.2f} |" for s, k in slopes.items()))
         steep = [s for s in STAGES if slopes.get(s, 0.0) > SUPERLINEAR]
         print(f"\nfirst stage steeper than n^{SUPERLINEAR}: {steep[0] if steep else 'none'}")
