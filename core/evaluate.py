@@ -47,7 +47,8 @@ def align_similarity(R_est, C_est, R_gt, C_gt):
     ce = C_est @ A.T
     me, mg = ce.mean(axis=0), C_gt.mean(axis=0)
     de, dg = ce - me, C_gt - mg
-    s = float(np.sum(de * dg) / max(np.sum(de * de), 1e-300))
+    # a negative scale would turn the centres inside out: no similarity does that, so it is not allowed
+    s = max(float(np.sum(de * dg) / max(np.sum(de * de), 1e-300)), 0.0)
     return s, A, mg - s * me
 
 

@@ -282,13 +282,20 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
     t = tracks.restrict_images(registered, min_length=2)
     t, X = _triangulated(P, t, registered, avg.N)
     if refine_centres and len(ids) >= 3 and t.n_tracks:
-        C_new = _centres_from_tracks(K, R, C, ids, t, X)
-        P_new = P.copy()
-        P_new[ids] = projection_from_pose(K[ids], R[ids], C_new)
-        t_new, X_new = _triangulated(P_new, tracks.restrict_images(registered, min_length=2), registered, avg.N)
-        # kept only when the tracks agree better with it (with rotations far off, they do not)
-        if _fit(P_new, t_new, X_new) < _fit(P, t, X):
-            C[ids], P, t, X = C_new, P_new, t_new, X_new
+        # from the stitched centres, and from BATA rounds (for a stitched model far off): the one whose
+        # tracks reproject best wins, the stitched model included (with rotations far off, it does)
+        best = _fit(P, t, X)
+        all_tracks = tracks.restrict_images(registered, min_length=2)
+        for from_bearings in (False, True):
+            C_new = _centres_from_tracks(K, R, C, ids, t, X, from_bearings)
+            P_new = P.copy()
+            P_new[ids] = projection_from_pose(K[ids], R[ids], C_new)
+            t_new, X_new = _triangulated(P_new, all_tracks, registered, avg.N)
+            fit = _fit(P_new, t_new, X_new)
+            if fit < best:
+                best, C_best, P_best, t_best, X_best = fit, C_new, P_new, t_new, X_new
+        if best < _fit(P, t, X):
+            C[ids], P, t, X = C_best, P_best, t_best, X_best
     info = {"triplets_stitched": int(len(part.triplets)), "tree_depth": int(part.depth.max()) if len(part.depth) else 0}
     if avg.virtual is not None:
         virt = part.cameras[~real]
@@ -334,12 +341,12 @@ def _averaged_rotations(ids: np.ndarray, R: np.ndarray, i: np.ndarray, j: np.nda
     return average_rotations(R, pos[both, 0], pos[both, 1], R_ij[both])[0]
 
 
-def _centres_from_tracks(K, R, C, ids: np.ndarray, t: Tracks, X: np.ndarray) -> np.ndarray:
+def _centres_from_tracks(K, R, C, ids: np.ndarray, t: Tracks, X: np.ndarray, bearing_start: bool = False) -> np.ndarray:
     """The registered cameras' centres re-solved from all tracks with their rotations fixed."""
     local = -np.ones(len(K), int)
     local[ids] = np.arange(len(ids))
     t_local = Tracks(t.track, local[t.image], t.keypoint, t.xy, t.n_tracks)
-    return refine_positions(R[ids], C[ids], K[ids], t_local, X)[0]
+    return refine_positions(R[ids], C[ids], K[ids], t_local, X, bearing_start=bearing_start)[0]
 
 
 def _track_colors(graph: ViewGraph, t: Tracks) -> np.ndarray | None:

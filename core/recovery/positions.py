@@ -19,6 +19,21 @@ the origin of the solve, and the distance from it to the farthest camera along
 their initial direction keeps its initial value (without it the minimum is
 all cameras at one point). Calibrated models only; the
 uncalibrated path has no rotations before the metric upgrade.
+
+That solve needs a start near the answer: it measures the angle between a
+ray and a line, so it cannot tell a point in front of a camera from one
+behind it, and from a poor start (R4's stitched centres on 45 cameras, 3 m
+off) it folded the chain onto one camera. It therefore starts from a few
+rounds of the bearing cost of BATA (Zhuang, Cheong and Lee, "Baseline
+desensitizing in translation averaging", CVPR 2018), which GLOMAP also uses:
+sum_ij |d_ij (X_j - C_i) - v_ij|^2 with a scale d_ij >= 0 per observation.
+It is scale free, so nothing collapses, and a point behind its camera pays
+for it. Alternating between the d_ij (closed form) and the positions (a
+sparse n x n system, the points eliminated) converges slowly but from
+anywhere; the angle solve then finishes fast (measured there: 3 m -> 0.005 m).
+From a good start, 30 such rounds can leave it worse off than it was (VC on
+500 cameras: 1 m -> 14 m), so the caller tries both starts and keeps the one
+whose tracks reproject best.
 """
 
 from __future__ import annotations
@@ -46,12 +61,45 @@ def _block_sparse(rows: np.ndarray, cols: np.ndarray, blocks: np.ndarray, shape:
     return sp.csr_matrix((blocks.ravel(), (r.ravel(), c.ravel())), shape=shape)
 
 
+def _bearing_start(i, j, v, C, X, unseen, iterations: int = 30):
+    """A few rounds of min sum |d_ij (X_j - C_i) - v_ij|^2 (d_ij >= 0), camera 0 fixed; see the module docstring.
+
+    For fixed d every weight is isotropic (d^2 I), so the points drop out
+    per point and the cameras' system is one sparse n x n matrix for all
+    three coordinates. d_ij has a floor of a tenth of its value for a point
+    on the ray, so that a point behind its camera is still pulled round.
+    """
+    n, N = len(C), len(X)
+    C, X = C.copy(), X.copy()
+    free = np.arange(n) != 0
+    for _ in range(iterations):
+        r = X[j] - C[i]
+        rr = np.maximum(np.einsum("ki,ki->k", r, r), 1e-300)
+        d = np.maximum(np.einsum("ki,ki->k", r, v), 0.1 * np.sqrt(rr)) / rr
+        res = np.linalg.norm(d[:, None] * r - v, axis=1)
+        w = 1.0 / (1.0 + (res / (3.0 * max(1.4826 * float(np.median(res)), 1e-9))) ** 2)  # Cauchy
+        a, g = w * d * d, (w * d)[:, None] * v
+        hx = np.bincount(j, weights=a, minlength=N) + 1e-300
+        B = sp.csr_matrix((a, (i, j)), shape=(n, N))
+        gx = np.stack([np.bincount(j, weights=g[:, k], minlength=N) for k in range(3)], axis=1)
+        gc = -np.stack([np.bincount(i, weights=g[:, k], minlength=n) for k in range(3)], axis=1)
+        S = (sp.diags(np.bincount(i, weights=a, minlength=n)) - B @ sp.diags(1.0 / hx) @ B.T).tocsr()
+        rhs = gc + B @ (gx / hx[:, None]) - S[:, [0]] @ C[[0]]
+        Sf = S[free][:, free]
+        Sf = Sf + 1e-12 * max(float(Sf.diagonal().mean()), 1e-300) * sp.identity(Sf.shape[0])
+        C[free] = spla.splu(sp.csc_matrix(Sf)).solve(rhs[free])
+        X_new = (gx + B.T @ C) / hx[:, None]
+        X = np.where(unseen[:, None], X, X_new)
+    return C, X
+
+
 def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks, X: np.ndarray,
-                     iterations: int = 10, tol: float = 1e-8) -> tuple[np.ndarray, np.ndarray]:
+                     iterations: int = 10, tol: float = 1e-8, bearing_start: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Centres (n, 3) and points (n_tracks, 3) of cameras with fixed rotations, from the tracks.
 
     `C` and `X` are the starting values (they set the depth weights and the
-    gauge). Observations of tracks seen once are ignored. The solve minimises
+    gauge); with `bearing_start` they only start the BATA rounds, for a start
+    that may be far off. Observations of tracks seen once are ignored. The solve minimises
     an angle, not a reprojection error, and a chain of cameras with too few
     shared points can collapse in it: callers keep the result only when the
     tracks reproject better (solver._model_from_part does).
@@ -63,15 +111,18 @@ def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks
     proj = np.eye(3)[None] - v[:, :, None] * v[:, None, :]  # (obs, 3, 3): removes the bearing direction
     origin = C[0].copy()
     C, X = C - origin, X - origin
+    if len(i) == 0 or not np.linalg.norm(C, axis=1).max() > 0:
+        return C + origin, X + origin
+    unseen = np.bincount(j, minlength=N) == 0
+    X = np.where(np.isfinite(X), X, 0.0)
+    if bearing_start:
+        C, X = _bearing_start(i, j, v, C, X, unseen)
     far = int(np.argmax(np.linalg.norm(C, axis=1)))
     D = float(np.linalg.norm(C[far]))
-    if D == 0.0 or len(i) == 0:
-        return C + origin, X + origin
     free = np.repeat(np.arange(n) != 0, 3)  # camera 0 stays at the origin
     a = np.zeros(3 * n)
     a[3 * far: 3 * far + 3] = C[far] / D
     a = a[free]
-    unseen = np.bincount(j, minlength=N) == 0
     for _ in range(iterations):
         ray = X[j] - C[i]
         d = np.linalg.norm(ray, axis=1)

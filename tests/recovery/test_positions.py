@@ -59,3 +59,31 @@ def test_many_wrong_observations_can_defeat_it_which_the_solver_checks():
 
     if pose_errors(s.R, C, reg, s.R, s.C).mean_position > pose_errors(s.R, C0, reg, s.R, s.C).mean_position:
         assert median_error(C) > median_error(C0)
+
+
+def test_r4_on_a_long_straight_trajectory_gets_its_centres_from_the_tracks():
+    """45 cameras on KITTI's straightest stretch, 0.5 px noise, 10 % outlier matches. R4's stitched
+    centres were 3 m off (its cover is one chain of consecutive triplets, each with its own scale
+    error); rotations averaged over every pair and centres re-solved from the tracks, starting from
+    the BATA rounds, bring them to 5 mm before bundle adjustment."""
+    from dataclasses import replace
+    from pathlib import Path
+
+    from core import pipeline
+    from core.benchmark.scale import _trajectory_scene
+    from core.graph.tracks import build_tracks
+    from core.synthetic import MeasureOptions, measure
+
+    s = _trajectory_scene(45, 60, 0)
+    g = measure(s, MeasureOptions(noise_px=0.5, outlier_fraction=0.1, calibrated=True, seed=0, max_pairs_per_image=8))
+    inputs = pipeline.Inputs("synthetic", Path("."), g, build_tracks(g), "ground truth")
+    options = pipeline.PipelineOptions(method="r4")
+    errors = {}
+    for refine in (False, True):
+        o = replace(options, solver=replace(options.solver, refine_poses=refine))
+        _, _, cover = pipeline.make_cover(g, o)
+        m = pipeline.run_recovery(inputs, pipeline.run_averaging(inputs, cover, o), o)[0]
+        assert m.n_registered == 45
+        errors[refine] = pose_errors(m.R, m.C, m.registered, s.R, s.C).mean_position
+    assert errors[False] > 1.0  # measured: 3.0 m
+    assert errors[True] < 0.02  # measured: 0.005 m
