@@ -284,18 +284,15 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
     if refine_centres and len(ids) >= 3 and t.n_tracks:
         # from the stitched centres, and from BATA rounds (for a stitched model far off): the one whose
         # tracks reproject best wins, the stitched model included (with rotations far off, it does)
-        best = _fit(P, t, X)
+        candidates = [(_fit(P, t, X), C[ids], P, t, X)]
         all_tracks = tracks.restrict_images(registered, min_length=2)
         for from_bearings in (False, True):
             C_new = _centres_from_tracks(K, R, C, ids, t, X, from_bearings)
             P_new = P.copy()
             P_new[ids] = projection_from_pose(K[ids], R[ids], C_new)
             t_new, X_new = _triangulated(P_new, all_tracks, registered, avg.N)
-            fit = _fit(P_new, t_new, X_new)
-            if fit < best:
-                best, C_best, P_best, t_best, X_best = fit, C_new, P_new, t_new, X_new
-        if best < _fit(P, t, X):
-            C[ids], P, t, X = C_best, P_best, t_best, X_best
+            candidates.append((_fit(P_new, t_new, X_new), C_new, P_new, t_new, X_new))
+        _, C[ids], P, t, X = min(candidates, key=lambda c: c[0])
     info = {"triplets_stitched": int(len(part.triplets)), "tree_depth": int(part.depth.max()) if len(part.depth) else 0}
     if avg.virtual is not None:
         virt = part.cameras[~real]

@@ -263,8 +263,8 @@ def _joint_centres(cams, ids, Rot, shift, local, scale, init, weights, tri_of, r
     """All camera centres at once, by least squares over every triplet (Euclidean).
 
     Each triplet t maps its local centres c into the common frame with its
-    scale s_t (from _scale_averaging, held fixed here), its rotation from the
-    tree and its own shift u_t: C_i = s_t Q_t c_tk + u_t. Solving for every C_i
+    scale s_t (from _scale_averaging, held fixed here), its rotation Q_t (from
+    the tree, or fitted to better rotations) and its own shift u_t: C_i = s_t Q_t c_tk + u_t. Solving for every C_i
     and u_t together, with the root triplet fixed, spreads the error over all
     triplets instead of accumulating it along the tree's paths. Residuals are
     divided by s_t, so each triplet counts in its own units, and Cauchy
