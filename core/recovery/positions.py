@@ -23,17 +23,18 @@ uncalibrated path has no rotations before the metric upgrade.
 That solve needs a start near the answer: it measures the angle between a
 ray and a line, so it cannot tell a point in front of a camera from one
 behind it, and from a poor start (R4's stitched centres on 45 cameras, 3 m
-off) it folded the chain onto one camera. It therefore starts from a few
-rounds of the bearing cost of BATA (Zhuang, Cheong and Lee, "Baseline
+off) it folded the chain onto one camera. A second start therefore comes from
+a few rounds of the bearing cost of BATA (Zhuang, Cheong and Lee, "Baseline
 desensitizing in translation averaging", CVPR 2018), which GLOMAP also uses:
-sum_ij |d_ij (X_j - C_i) - v_ij|^2 with a scale d_ij >= 0 per observation.
-It is scale free, so nothing collapses, and a point behind its camera pays
-for it. Alternating between the d_ij (closed form) and the positions (a
-sparse n x n system, the points eliminated) converges slowly but from
-anywhere; the angle solve then finishes fast (measured there: 3 m -> 0.005 m).
-From a good start, 30 such rounds can leave it worse off than it was (VC on
-500 cameras: 1 m -> 14 m), so the caller tries both starts and keeps the one
-whose tracks reproject best.
+sum_ij |d_ij (X_j - C_i) - v_ij|^2 with a scale d_ij >= 0 per observation,
+alternating between the d_ij (closed form) and the positions (a sparse n x n
+system, the points eliminated). It has no gauge to collapse against, and a
+point behind its camera pays for it; from R4's poor start it led the angle
+solve to 0.005 m. It is no cure-all: its rounds converge slowly, and on
+forward motion it can bunch the cameras with the points far off (from VC's
+good start on 500 cameras it gave 14 m where the angle solve alone gave
+121 m, and neither is right). So the caller tries both starts and keeps
+whichever, the stitched model included, reprojects best.
 """
 
 from __future__ import annotations

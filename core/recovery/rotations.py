@@ -7,8 +7,9 @@ stitched rotations were 0.42 deg off on average, and the centres, solved
 with the rotations held fixed (recovery/positions.py), came out 133 m off.
 The relative rotations of all verified pairs of the viewing graph, decomposed
 from their own essential matrices, were 0.04 deg off (median); averaged
-together they gave rotations 0.04 deg off, and centres 0.96 m off before
-bundle adjustment.
+together they gave rotations 0.04 deg off (the averaged tensors of the
+cover's triplets gave 0.10 deg per pair), and on 45 cameras the centres
+solved with them came within 5 mm before bundle adjustment.
 
 The averaging is iteratively reweighted least squares on the Lie algebra
 (Chatterjee and Govindu, "Robust relative rotation averaging", 2018): with
