@@ -25,7 +25,7 @@ import numpy as np
 from scipy.sparse import coo_matrix, diags
 from scipy.sparse.linalg import splu
 
-from ..geometry import skew
+from ..geometry import rotation_about
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
@@ -39,14 +39,9 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 
 
 def so3_exp(w: np.ndarray) -> np.ndarray:
-    """Rotation matrices (k, 3, 3) of rotation vectors (k, 3) (Rodrigues)."""
+    """Rotation matrices (k, 3, 3) of rotation vectors (k, 3); the zero vector gives the identity."""
     theta = np.linalg.norm(w, axis=1)
-    small = theta < 1e-8
-    t = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta ** 2 / 6.0, np.sin(t) / t)
-    b = np.where(small, 0.5 - theta ** 2 / 24.0, (1.0 - np.cos(t)) / t ** 2)
-    W = skew(w)
-    return np.eye(3)[None] + a[:, None, None] * W + b[:, None, None] * (W @ W)
+    return rotation_about(np.where(theta[:, None] > 0, w, [1.0, 0.0, 0.0]), theta)
 
 
 def average_rotations(R: np.ndarray, a: np.ndarray, b: np.ndarray, M: np.ndarray, fixed: int = 0,
