@@ -126,9 +126,8 @@ def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks
     a = a[free]
     for _ in range(iterations):
         ray = X[j] - C[i]
-        d = np.linalg.norm(ray, axis=1)
-        scale = float(np.median(d[np.isfinite(d)])) if np.isfinite(d).any() else 1.0
-        d = np.where(np.isfinite(d), d, scale)
+        d = np.linalg.norm(ray, axis=1)  # finite: the points were made finite above
+        scale = float(np.median(d))
         angle = np.arccos(np.clip(np.nan_to_num(np.einsum("ki,ki->k", ray, v) / d, nan=-1.0), -1.0, 1.0))
         sigma = max(3.0 * float(np.median(angle)), 1e-9)
         # 1/d^2 turns the residual into an angle (capped: a camera must not win weight by closing in on
@@ -142,7 +141,7 @@ def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks
         mu = 1e-9 * float(np.mean(np.trace(Hxx, axis1=1, axis2=2)))
         Hxx += mu * np.eye(3)
         Hxx_inv = np.linalg.inv(Hxx)
-        pull = mu * np.nan_to_num(X)
+        pull = mu * X
         Hcx = _block_sparse(i, j, -Q, (3 * n, 3 * N))
         Hinv = _block_sparse(np.arange(N), np.arange(N), Hxx_inv, (3 * N, 3 * N))
         S = _block_sparse(i, i, Q, (3 * n, 3 * n)) - Hcx @ Hinv @ Hcx.T

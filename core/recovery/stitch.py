@@ -236,7 +236,8 @@ def _scale_averaging(tri: np.ndarray, local: np.ndarray, log_s0: np.ndarray, ver
     u, v = u[ok], v[ok]
     obs = np.log(l_v[ok]) - np.log(l_u[ok])  # log s_u - log s_v
     # a ratio that rests on tensors alone (no 3-view matches) still bridges, but is outvoted
-    w = np.where(verified[u] & verified[v], 1.0, 0.05)
+    prior = np.where(verified[u] & verified[v], 1.0, 0.05)
+    w = prior
     m, e = len(tri), len(u)
     if m == 1 or e == 0:
         return log_s0
@@ -253,7 +254,7 @@ def _scale_averaging(tri: np.ndarray, local: np.ndarray, log_s0: np.ndarray, ver
         x = splu(N + diags(np.full(len(free), eps))).solve(A.T @ (w * b) + eps * log_s0[free])
         r = np.abs(A @ x - b)
         sigma = max(1.4826 * float(np.median(r)), 1e-12)
-        w = np.where(verified[u] & verified[v], 1.0, 0.05) / (1.0 + (r / (3.0 * sigma)) ** 2)
+        w = prior / (1.0 + (r / (3.0 * sigma)) ** 2)
     out = log_s0.copy()
     out[free] = x
     return out

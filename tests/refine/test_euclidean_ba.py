@@ -79,9 +79,8 @@ def test_cancel_stops_ceres():
 def test_ctrl_c_stops_ceres_at_once():
     """Ceres runs on a worker thread, so Ctrl-C (KeyboardInterrupt in the main thread) is not held back by C++."""
     import _thread
-    import threading
-
     import signal
+    import threading
 
     m, _ = _model(n=20, n_points=8000, seed=6)
     p = _perturb(m, seed=7, point_noise=0.3)
