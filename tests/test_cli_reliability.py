@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.conftest import data_path
+from tests.conftest import REPO, data_path
 from tests.test_reconstruct_cli import KITTI, assert_clean_failure, cli, kitti_frames
 
-CALIB = data_path(KITTI, "calib.txt")
+CALIB = REPO / "resources" / "samples" / "kitti06" / "calib.txt"  # the same file as the KITTI 06 dataset's; bundled
 
 
 def no_temporary_folders(parent: Path) -> bool:
