@@ -22,7 +22,8 @@ import numpy as np
 from .geometry import fundamental_from_cameras, project_to_so3, projection_from_pose, rotation_about, skew
 from .graph.viewgraph import ViewGraph
 
-KITTI_POSES = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_poses"
+# Bundled copies of shared/data/kitti_poses (source and licence beside them).
+KITTI_POSES = Path(__file__).resolve().parents[1] / "resources" / "kitti_poses"
 KITTI_K = np.array([[707.0912, 0.0, 601.8873], [0.0, 707.0912, 183.1104], [0.0, 0.0, 1.0]])
 KITTI_SIZE = (1226, 370)
 
