@@ -60,6 +60,7 @@ class MeasureOptions:
     min_common: int = 12  # fewest shared points for a pair to be matched
     max_pairs_per_image: int | None = None  # keep only each image's strongest pairs
     seed: int = 0
+    threads: int = 1  # processes for the two-view RANSAC; the result does not depend on it
 
 
 @dataclass
@@ -243,13 +244,18 @@ def exact_tensors(scene: Scene, pairs: np.ndarray, calibrated: bool) -> np.ndarr
 
 
 def measure(scene: Scene, m: MeasureOptions = MeasureOptions()) -> ViewGraph:
-    """Keypoints, noisy matches with outliers, and measured pairwise tensors."""
-    from .frontend.twoview import estimate_pair  # the same two-view step real images use
+    """Keypoints, noisy matches with outliers, and measured pairwise tensors.
+
+    Every random draw happens here, in pair order, before the RANSAC of the
+    pairs runs (in `m.threads` processes), so the graph is the same for any
+    number of threads.
+    """
+    from scipy.sparse import csr_matrix
+
+    from .frontend.run import parallel_map  # the same process pool that real images use
 
     rng = np.random.default_rng(m.seed + 7919 * scene.options.seed)
     n = scene.n_cameras
-    from scipy.sparse import csr_matrix
-
     vis = scene.visible
     # keypoints: each visible point, with Gaussian noise; kp_of[c, p] is its index in image c
     kp_of = -np.ones(vis.shape, dtype=np.int32)
@@ -265,36 +271,34 @@ def measure(scene: Scene, m: MeasureOptions = MeasureOptions()) -> ViewGraph:
         ii, jj = _strongest_pairs(ii, jj, common, m.max_pairs_per_image)
     pairs = np.stack([ii, jj], axis=1).astype(int)
     K = scene.K if m.calibrated else None
-    exact = exact_tensors(scene, pairs, m.calibrated) if m.exact else None
-    kept, inliers, putative, Fs, Es = [], [], [], [], []
-    for p, (i, j) in enumerate(pairs):
+    matches, truly, seeds = [], [], []
+    for i, j in pairs:
         pts = np.flatnonzero(vis[i] & vis[j])
         match = np.stack([kp_of[i, pts], kp_of[j, pts]], axis=1)
+        good = np.ones(len(match), bool)
         n_out = int(round(m.outlier_fraction * len(match)))
         if n_out:
             rows = rng.choice(len(match), size=n_out, replace=False)
             match[rows, 1] = rng.integers(0, len(keypoints[j]), size=n_out)
-        if m.exact:
-            good = np.ones(len(match), bool)
-            if n_out:
-                good[rows] = False
-            T = exact[p]
-            E = T if m.calibrated else None
-            F = _f_from_e(T, scene.K[i], scene.K[j]) if m.calibrated else T
-        else:
-            res = estimate_pair(keypoints[i][match[:, 0]], keypoints[j][match[:, 1]],
-                                None if K is None else K[i], None if K is None else K[j],
-                                threshold_px=m.ransac_threshold_px, seed=int(rng.integers(1 << 31)))
-            if res is None:
-                continue
-            F, E, good = res
-        if good.sum() < 8:
-            continue
-        kept.append(p)
-        inliers.append(match[good])
-        putative.append(match)
-        Fs.append(F)
-        Es.append(E)
+            good[rows] = False
+        matches.append(match)
+        truly.append(good)
+        seeds.append(0 if m.exact else int(rng.integers(1 << 31)))
+    if m.exact:
+        T = exact_tensors(scene, pairs, m.calibrated)
+        E = T if m.calibrated else [None] * len(pairs)
+        F = [_f_from_e(t, scene.K[i], scene.K[j]) for t, (i, j) in zip(T, pairs)] if m.calibrated else T
+        results = list(zip(F, E, truly))
+    else:
+        jobs = [(keypoints[i][mt[:, 0]], keypoints[j][mt[:, 1]], None if K is None else K[i],
+                 None if K is None else K[j], m.ransac_threshold_px, s)
+                for (i, j), mt, s in zip(pairs, matches, seeds)]
+        results = parallel_map(_ransac_pair, jobs, threads=m.threads)
+    kept = [p for p, res in enumerate(results) if res is not None and res[2].sum() >= 8]
+    inliers = [matches[p][results[p][2]] for p in kept]
+    putative = [matches[p] for p in kept]
+    Fs = [results[p][0] for p in kept]
+    Es = [results[p][1] for p in kept]
     pairs = pairs[kept].reshape(-1, 2)
     return ViewGraph(
         names=[f"cam{c:04d}.png" for c in range(n)],
@@ -308,6 +312,13 @@ def measure(scene: Scene, m: MeasureOptions = MeasureOptions()) -> ViewGraph:
         putative=putative,
         info={"source": "synthetic", "layout": scene.options.layout},
     )
+
+
+def _ransac_pair(xi, xj, Ki, Kj, threshold_px, seed):
+    """The two-view step that real images use, as a picklable job for the pool."""
+    from .frontend.twoview import estimate_pair
+
+    return estimate_pair(xi, xj, Ki, Kj, threshold_px=threshold_px, seed=seed)
 
 
 def _f_from_e(E: np.ndarray, Ki: np.ndarray, Kj: np.ndarray) -> np.ndarray:

@@ -147,14 +147,14 @@ def run_images(n: int, seed: int, threads: int, workdir: Path) -> dict:
                 {"render_s": render_s, "method": result.method})
 
 
-def run_tracks(n: int, seed: int, method: str = "auto") -> dict:
+def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1) -> dict:
     from .. import pipeline
     from ..graph.tracks import build_tracks
     from ..synthetic import MeasureOptions, measure
 
     scene = _trajectory_scene(n, 60, seed)
     graph = measure(scene, MeasureOptions(noise_px=0.5, outlier_fraction=0.1, calibrated=True, seed=seed,
-                                          max_pairs_per_image=8))
+                                          max_pairs_per_image=8, threads=threads))
     inputs = Inputs("synthetic", Path("."), graph, build_tracks(graph), "ground-truth K")
     options = PipelineOptions(seed=seed, method=method)
     timings = {}
@@ -199,7 +199,7 @@ def add_parser(sub):
                                      "track-level scenes up to thousands of cameras")
     p.add_argument("--images", type=int, default=300, help="frames in the rendered image folder (0: skip)")
     p.add_argument("--cameras", type=int, nargs="*", default=[250, 500, 1000, 2000], help="track-level scene sizes")
-    p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="worker processes for the front end")
+    p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="worker processes for the front end and the scenes' two-view RANSAC")
     p.add_argument("--method", default="auto", choices=["auto", "vc", "r4", "gesfm"],
                    help="method for the track-level scenes (one method keeps the growth exponents comparable)")
     p.add_argument("--seed", type=int, default=0)
@@ -217,7 +217,7 @@ def main(a) -> int:
         print(markdown_table(rows[-1:], COLUMNS), flush=True)
     track_rows = []
     for n in a.cameras:
-        track_rows.append(run_tracks(n, a.seed, a.method))
+        track_rows.append(run_tracks(n, a.seed, a.method, a.threads))
         print(markdown_table(track_rows[-1:], COLUMNS), flush=True)
     rows += track_rows
     print("\n### time per stage\n\n" + markdown_table(rows, COLUMNS))
