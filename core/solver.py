@@ -26,7 +26,7 @@ from .model import Model
 from .recovery.euclidean import relative_poses
 from .recovery.positions import refine_positions
 from .recovery.rotations import average_rotations
-from .recovery.stitch import Stitched, stitch
+from .recovery.stitch import Stitched, group_median, stitch
 from .recovery.triangulate import depths, to_euclidean, triangulate
 from .refine.filtering import clean, observation_errors, pixel_errors
 from .recovery.triplets import recover_euclidean, recover_projective
@@ -224,8 +224,9 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
     pair_rotations = None
     if avg.calibrated:
         owner_p, xi, xj = _pair_corr(graph, N, options)  # real pairs come first in Y
+        measured_R = None
         if options.refine_poses:
-            pair_rotations = _measured_rotations(graph, owner_p, xi, xj, options.cover.min_inliers)
+            pair_rotations, measured_R = _measured_rotations(graph, owner_p, xi, xj, options.cover.min_inliers)
         priors = None
         v = avg.virtual
         if v is not None and len(Y.pairs) > len(graph.pairs):
@@ -238,7 +239,7 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
             pt[len(graph.pairs):] = v.prior_t
             priors = (hp, pR, pt)
         phase(0.1, f"cameras of {len(tri)} triplets")
-        tc = recover_euclidean(Y, tri, col, (owner_p, xi, xj), tri_corr, priors)
+        tc = recover_euclidean(Y, tri, col, (owner_p, xi, xj), tri_corr, priors, measured_R)
     else:
         phase(0.1, f"cameras of {len(tri)} triplets")
         tc = recover_projective(Y, tri, col, tri_corr)
@@ -282,12 +283,14 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
     t = tracks.restrict_images(registered, min_length=2)
     t, X = _triangulated(P, t, registered, avg.N)
     if refine_centres and len(ids) >= 3 and t.n_tracks:
-        # from the stitched centres, and from BATA rounds (for a stitched model far off): the one whose
-        # tracks reproject best wins, the stitched model included (with rotations far off, it does)
+        # from the stitched centres, and from BATA rounds (for a stitched model far off): of those that
+        # keep the local baselines, the one whose tracks reproject best wins, the stitched model included
         candidates = [(_fit(P, t, X), C[ids], P, t, X)]
         all_tracks = tracks.restrict_images(registered, min_length=2)
         for from_bearings in (False, True):
             C_new = _centres_from_tracks(K, R, C, ids, t, X, from_bearings)
+            if not _keeps_local_baselines(graph.pairs, ids, C[ids], C_new):
+                continue
             P_new = P.copy()
             P_new[ids] = projection_from_pose(K[ids], R[ids], C_new)
             t_new, X_new = _triangulated(P_new, all_tracks, registered, avg.N)
@@ -304,6 +307,35 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
                   metric=avg.calibrated, info=info)
     # before BA the cameras are only approximate: keep generous thresholds, BA tightens them
     return clean(model, max_error_px=max(8.0, 3.0 * float(np.median(observation_errors(model, X)))) if len(X) else 8.0)
+
+
+LOCAL_BASELINE_FACTOR = 3.0
+
+
+def _keeps_local_baselines(pairs: np.ndarray, ids: np.ndarray, C_old: np.ndarray, C_new: np.ndarray) -> bool:
+    """Whether re-solved centres keep each camera's baselines to its verified pairs within a factor of 3.
+
+    The re-solve is there to undo scale drift along a chain, which changes the
+    baselines slowly; the stitched model's local baselines come straight from
+    its triplets (log-ratio errors near 0.01 on KITTI trajectories). A camera
+    whose baselines shrink or grow threefold against the common scale is one
+    that the angle cost let clump (it cannot see a collapse: on a 500-camera
+    KITTI trajectory it pulled the 50 cameras of a curve onto one point while
+    reprojecting better than the stitched model).
+    """
+    pos = np.searchsorted(ids, pairs)
+    ok = np.all(ids[np.minimum(pos, len(ids) - 1)] == pairs, axis=1)
+    a, b = pos[ok, 0], pos[ok, 1]
+    old = np.linalg.norm(C_old[a] - C_old[b], axis=1)
+    new = np.linalg.norm(C_new[a] - C_new[b], axis=1)
+    good = (old > 0) & (new > 0)
+    if not good.any():
+        return False
+    r = np.log(new[good] / old[good])
+    r -= np.median(r)
+    cams = np.r_[a[good], b[good]]
+    per_camera = group_median(cams, np.r_[r, r][:, None], np.unique(cams))
+    return bool(np.all(np.abs(per_camera) <= np.log(LOCAL_BASELINE_FACTOR)))
 
 
 def _fit(P: np.ndarray, t: Tracks, X: np.ndarray) -> float:
@@ -325,10 +357,15 @@ def _triangulated(P: np.ndarray, t: Tracks, registered: np.ndarray, N: np.ndarra
 
 
 def _measured_rotations(graph: ViewGraph, owner, xi, xj, min_inliers: int):
-    """(i, j, R_ij) of every verified pair, R_ij = R_i R_j^T from its own essential matrix and cheirality."""
+    """R_ij = R_i R_j^T of every verified pair, from its own essential matrix and cheirality.
+
+    Returns (i, j, R_ij) of the strong pairs, for rotation averaging, and R_ij of
+    every pair in graph order, NaN for the weak ones, for the triplets.
+    """
     R, _, _ = relative_poses(unit_frobenius(graph.E), owner, xi, xj)
     strong = graph.n_inliers >= min_inliers
-    return graph.pairs[strong, 0], graph.pairs[strong, 1], R[strong]
+    per_pair = np.where(strong[:, None, None], R, np.nan)
+    return (graph.pairs[strong, 0], graph.pairs[strong, 1], R[strong]), per_pair
 
 
 def _averaged_rotations(ids: np.ndarray, R: np.ndarray, i: np.ndarray, j: np.ndarray, R_ij: np.ndarray) -> np.ndarray:

@@ -55,16 +55,22 @@ def two_view_depths(R: np.ndarray, t: np.ndarray, xi: np.ndarray, xj: np.ndarray
 
 def relative_poses(E: np.ndarray, owner: np.ndarray, xi: np.ndarray, xj: np.ndarray,
                    prior_R: np.ndarray | None = None, prior_t: np.ndarray | None = None,
-                   has_prior: np.ndarray | None = None):
+                   has_prior: np.ndarray | None = None, known_R: np.ndarray | None = None):
     """The (R_ij, t_ij) of each pair block E (P, 3, 3), chosen by cheirality.
 
     owner (k,) assigns correspondences (xi, xj: homogeneous normalised
     coordinates in images i and j) to pairs. Pairs flagged in has_prior
-    choose the candidate closest to (prior_R, prior_t) instead. Returns R
-    (P, 3, 3), t (P, 3) with E ~ [t]x R, and the fraction of the pair's
-    correspondences in front of both cameras.
+    choose the candidate closest to (prior_R, prior_t) instead. Pairs with a
+    finite known_R (P, 3, 3) keep that rotation, and cheirality under it
+    decides the sign of t (with a rotation 2 degrees off, forward motion
+    put half the points behind either way). Returns R (P, 3, 3),
+    t (P, 3) with E ~ [t]x R, and the fraction of the pair's correspondences
+    in front of both cameras.
     """
     Rc, tc = essential_candidates(E)
+    if known_R is not None:  # with the rotation known, the candidates differ in the sign of t only
+        known = np.all(np.isfinite(known_R), axis=(1, 2))
+        Rc[known] = known_R[known][:, None]
     n_pairs = len(E)
     score = np.zeros((n_pairs, 4))
     if len(owner):

@@ -171,7 +171,7 @@ def _group_sum(groups: np.ndarray, values: np.ndarray, ids: np.ndarray) -> np.nd
     return out
 
 
-def _group_median(groups: np.ndarray, values: np.ndarray, ids: np.ndarray) -> np.ndarray:
+def group_median(groups: np.ndarray, values: np.ndarray, ids: np.ndarray) -> np.ndarray:
     """Per-group median of each column of values (k, d)."""
     pos = np.searchsorted(ids, groups)
     count = np.bincount(pos, minlength=len(ids))
@@ -200,9 +200,9 @@ def _consensus_weights(groups: np.ndarray, values: np.ndarray, quality: np.ndarr
     use = verified | ~has_verified[pos]
     g, v = groups[use], values[use]
     count = np.bincount(pos[use], minlength=len(ids))
-    med = _group_median(g, v, ids)
+    med = group_median(g, v, ids)
     r = np.linalg.norm(v - med[np.searchsorted(ids, g)], axis=1)
-    sigma = 1.4826 * _group_median(g, r[:, None], ids)[:, 0]
+    sigma = 1.4826 * group_median(g, r[:, None], ids)[:, 0]
     limit = np.maximum(3.0 * sigma, 1e-12 * np.maximum(np.linalg.norm(med, axis=1), 1e-300))
     w = np.zeros(len(groups))
     w[use] = (r <= limit[np.searchsorted(ids, g)]).astype(float)

@@ -134,13 +134,32 @@ def recover_projective(Y: PairBlocks, triplets: np.ndarray, collinear: np.ndarra
     return TripletCameras(t, _point_quality(P, tri_corr, fit), P=P)
 
 
+def _known(pair_rotations: np.ndarray | None, used: np.ndarray) -> np.ndarray | None:
+    """pair_rotations (given for the first pairs of Y) at the pairs `used`, NaN beyond them."""
+    if pair_rotations is None:
+        return None
+    out = np.full((len(used), 3, 3), np.nan)
+    real = used < len(pair_rotations)
+    out[real] = pair_rotations[used[real]]
+    return out
+
+
 def recover_euclidean(Y: PairBlocks, triplets: np.ndarray, collinear: np.ndarray,
-                      pair_corr: tuple, tri_corr: tuple | None, priors: tuple | None = None) -> TripletCameras:
+                      pair_corr: tuple, tri_corr: tuple | None, priors: tuple | None = None,
+                      pair_rotations: np.ndarray | None = None) -> TripletCameras:
     """Rotations and centres per triplet from averaged essential blocks.
 
     pair_corr = (owner, xi, xj): 2-view correspondences (homogeneous
     normalised) owned by pair indices of Y, for cheirality. priors =
     (has_prior, R, t) per pair of Y, for pairs without images (virtual cameras).
+    pair_rotations (k, 3, 3), for the first k pairs of Y (NaN: none), replace
+    the rotations of the averaged blocks, whose translation directions stay:
+    a collinear triplet's baseline ratio comes from its 3-view matches, and a
+    rotation error biases it. On a 500-camera KITTI trajectory whose start is
+    a curve, the averaged blocks' rotations were off by 0.17 degrees there
+    (the measured pairs' by 0.04), which biased each triplet's log baseline
+    ratio by +0.01 to +0.03; over fifty triplets that made the stitched steps
+    three times too long.
     """
     t = np.sort(triplets, axis=1)
     m = len(t)
@@ -153,7 +172,7 @@ def recover_euclidean(Y: PairBlocks, triplets: np.ndarray, collinear: np.ndarray
     hp, pR, pt = priors if priors is not None else (None, None, None)
     R, tt, _ = relative_poses(Y.blocks[used], remap[owner[keep]], xi[keep], xj[keep],
                               None if pR is None else pR[used], None if pt is None else pt[used],
-                              None if hp is None else hp[used])
+                              None if hp is None else hp[used], _known(pair_rotations, used))
     Rt, Ct, closure = triplet_poses(R[remap[tp]], tt[remap[tp]], collinear, tri_corr)
     rep = np.stack([Rt[:, a] @ skew(Ct[:, a] - Ct[:, b]) @ np.swapaxes(Rt[:, b], 1, 2) for a, b in _PAIRS], axis=1)
     fit = _fit(Y.blocks[tp], rep)
