@@ -155,6 +155,7 @@ def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1) -> dic
     scene = _trajectory_scene(n, 60, seed)
     graph = measure(scene, MeasureOptions(noise_px=0.5, outlier_fraction=0.1, calibrated=True, seed=seed,
                                           max_pairs_per_image=8, threads=threads))
+    graph = pipeline.screen_baselines(graph)  # as load_input does: the trajectory may stand still
     inputs = Inputs("synthetic", Path("."), graph, build_tracks(graph), "ground-truth K")
     options = PipelineOptions(seed=seed, method=method)
     timings = {}
@@ -171,6 +172,7 @@ def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1) -> dic
         before = timed("recovery", pipeline.run_recovery, inputs, averaged, options)
         models, _ = timed("bundle_adjustment", pipeline.refine, before, options)
     return _row("tracks", n, timings, mon.peak, models[0], scene, {"method": method, "pairs": len(graph.pairs),
+                                                                   "no_baseline_pairs": len(graph.info["no_baseline_pairs"]),
                                                                    "triplets": int(cover.kept.sum())})
 
 
