@@ -227,6 +227,12 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
         measured_R = None
         if options.refine_poses:
             pair_rotations, measured_R = _measured_rotations(graph, owner_p, xi, xj, options.cover.min_inliers)
+            if avg.method == "r4e":
+                # R4's blocks are forced to collinear geometry, and with their own rotations a triplet
+                # that is not collinear fails to recover and drops out: with measured ones it looked
+                # sound (the mixed scene: 18 of 20 cameras registered, 7 m off, against the collinear
+                # run's 12 within 11 mm)
+                measured_R = None
         priors = None
         v = avg.virtual
         if v is not None and len(Y.pairs) > len(graph.pairs):
@@ -289,7 +295,7 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
         all_tracks = tracks.restrict_images(registered, min_length=2)
         for from_bearings in (False, True):
             C_new = _centres_from_tracks(K, R, C, ids, t, X, from_bearings)
-            if not _keeps_local_baselines(graph.pairs, ids, C[ids], C_new):
+            if avg.method != "r4e" and not _keeps_local_baselines(graph.pairs, ids, C[ids], C_new):
                 continue
             P_new = P.copy()
             P_new[ids] = projection_from_pose(K[ids], R[ids], C_new)
@@ -321,7 +327,10 @@ def _keeps_local_baselines(pairs: np.ndarray, ids: np.ndarray, C_old: np.ndarray
     whose baselines shrink or grow threefold against the common scale is one
     that the angle cost let clump (it cannot see a collapse: on a 500-camera
     KITTI trajectory it pulled the 50 cameras of a curve onto one point while
-    reprojecting better than the stitched model).
+    reprojecting better than the stitched model). Not for R4: its cover is one
+    chain of consecutive triplets with nothing to check a triplet's scale
+    against, and on 45 KITTI cameras its stitched baselines were off
+    threefold where the re-solve set them right (3 m to 5 mm).
     """
     pos = np.searchsorted(ids, pairs)
     ok = np.all(ids[np.minimum(pos, len(ids) - 1)] == pairs, axis=1)
