@@ -17,6 +17,11 @@ from app_helpers import copy_sample, make_window, wait_until
 pytestmark = pytest.mark.gui
 
 
+def _stopped(thread) -> bool:
+    """The worker thread is done: finished, or already deleted (deleteLater once it finished)."""
+    return not shiboken6.isValid(thread) or thread.isFinished()
+
+
 def _children_gone(timeout=3.0) -> bool:
     return wait_until(lambda: not multiprocessing.active_children(), timeout)
 
@@ -61,7 +66,7 @@ def test_cancel_during_matching_keeps_the_old_result(own_window):
     assert idle_s < 1.0
     assert w.run_outcome == "cancelled"
     assert w.progress_panel.rows["matching"].state == "cancelled"
-    assert wait_until(thread.isFinished, 5.0), "the worker did not stop"
+    assert wait_until(lambda: _stopped(thread), 5.0), "the worker did not stop"
     stop_s = time.perf_counter() - t0
     print(f"cancel during matching: window idle after {idle_s * 1000:.0f} ms, worker stopped after {stop_s:.2f} s")
     assert stop_s < 2.0
@@ -94,7 +99,7 @@ def test_cancel_terminates_the_bundle_adjustment_process(own_window):
     w.cancel()
     assert not w.is_running() and time.perf_counter() - t0 < 1.0
     # a finished thread is deleted (deleteLater), so a dead wrapper also means finished
-    assert wait_until(lambda: not shiboken6.isValid(thread) or thread.isFinished(), 3.0)
+    assert wait_until(lambda: _stopped(thread), 3.0)
     assert time.perf_counter() - t0 < 1.5
     assert _children_gone(2.0), "the BA process still runs"
     assert w.result is old
@@ -160,7 +165,7 @@ def test_cancel_as_each_solver_stage_starts(own_window, stage, change):
     finally:
         w._on_stage_started = original
     assert w.run_outcome == "cancelled" and not w.is_running()
-    assert wait_until(lambda: not shiboken6.isValid(thread) or thread.isFinished(), 5.0), "the worker did not stop"
+    assert wait_until(lambda: _stopped(thread), 5.0), "the worker did not stop"
     assert w.result is old and w.scene_view.result is old
     assert _files(w.work_dir) == before  # nothing half-written, nothing left behind
     assert _children_gone()
@@ -188,7 +193,7 @@ def test_cancel_as_feature_extraction_starts(themed_app, tmp_path):
         assert wait_until(lambda: w.run_outcome, 60)
         w._on_stage_started = original
         assert w.run_outcome == "cancelled" and w.result is None
-        assert wait_until(lambda: not shiboken6.isValid(thread) or thread.isFinished(), 10.0), "the worker did not stop"
+        assert wait_until(lambda: _stopped(thread), 10.0), "the worker did not stop"
         assert _children_gone(5.0)
         assert not [f for f in _files(w.work_dir) if f.suffix in (".db", ".tmp", ".part") or f.name.startswith(".")]
         done = []
