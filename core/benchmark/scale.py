@@ -171,9 +171,9 @@ def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1) -> dic
         averaged = timed("averaging", pipeline.run_averaging, inputs, cover, options)
         before = timed("recovery", pipeline.run_recovery, inputs, averaged, options)
         models, _ = timed("bundle_adjustment", pipeline.refine, before, options)
-    return _row("tracks", n, timings, mon.peak, models[0], scene, {"method": method, "pairs": len(graph.pairs),
-                                                                   "no_baseline_pairs": len(graph.info["no_baseline_pairs"]),
-                                                                   "triplets": int(cover.kept.sum())})
+    extra = {"method": method, "pairs": len(graph.pairs), "no_baseline_pairs": len(graph.info["no_baseline_pairs"]),
+             "triplets": int(cover.kept.sum())}
+    return _row("tracks", n, timings, mon.peak, models[0], scene, extra)
 
 
 def growth(rows: list[dict]) -> dict[str, float]:
@@ -201,7 +201,8 @@ def add_parser(sub):
                                      "track-level scenes up to thousands of cameras")
     p.add_argument("--images", type=int, default=300, help="frames in the rendered image folder (0: skip)")
     p.add_argument("--cameras", type=int, nargs="*", default=[250, 500, 1000, 2000], help="track-level scene sizes")
-    p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="worker processes for the front end and the scenes' two-view RANSAC")
+    p.add_argument("--threads", type=int, default=os.cpu_count() or 1,
+                   help="worker processes for the front end and the scenes' two-view RANSAC")
     p.add_argument("--method", default="auto", choices=["auto", "vc", "r4", "gesfm"],
                    help="method for the track-level scenes (one method keeps the growth exponents comparable)")
     p.add_argument("--seed", type=int, default=0)
