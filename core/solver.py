@@ -62,6 +62,11 @@ class Averaged:
     result: AveragingResult
     virtual: VirtualCameras | None = None
 
+    @property
+    def rank4(self) -> bool:
+        """R4's blocks: forced to collinear geometry, over one chain of consecutive triplets."""
+        return self.method in ("r4e", "r4f")
+
 
 def calibrated_path(graph: ViewGraph, method: str) -> bool:
     """Whether the method runs on E (calibrated) or F for this graph."""
@@ -227,7 +232,7 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
         measured_R = None
         if options.refine_poses:
             pair_rotations, measured_R = _measured_rotations(graph, owner_p, xi, xj, options.cover.min_inliers)
-            if avg.method == "r4e":
+            if avg.rank4:
                 # R4's blocks are forced to collinear geometry, and with their own rotations a triplet
                 # that is not collinear fails to recover and drops out: with measured ones it looked
                 # sound (the mixed scene: 18 of 20 cameras registered, 7 m off, against the collinear
@@ -295,7 +300,7 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
         all_tracks = tracks.restrict_images(registered, min_length=2)
         for from_bearings in (False, True):
             C_new = _centres_from_tracks(K, R, C, ids, t, X, from_bearings)
-            if avg.method != "r4e" and not _keeps_local_baselines(graph.pairs, ids, C[ids], C_new):
+            if not avg.rank4 and not _keeps_local_baselines(graph.pairs, ids, C[ids], C_new):
                 continue
             P_new = P.copy()
             P_new[ids] = projection_from_pose(K[ids], R[ids], C_new)
