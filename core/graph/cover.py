@@ -242,38 +242,61 @@ def _connect(kept: np.ndarray, allowed: np.ndarray, adj, triplets: np.ndarray, n
              cost: np.ndarray | None = None) -> np.ndarray:
     """Join the kept triplets' components (and uncovered cameras) by shortest paths through `allowed`.
 
-    Each round grows the largest component along the cheapest path to the
-    nearest other component or to a triplet that covers a camera nothing
-    covers yet; entering a triplet costs `cost` (default 1: paths in hops).
-    Components that no path reaches stay apart: they become separate models.
+    One multi-source shortest-path search from all kept triplets (entering a
+    triplet costs `cost`, default 1: paths in hops) gives every allowed
+    triplet its nearest kept one. The components are joined along the
+    bridges of a minimum spanning tree over them (Mehlhorn's Steiner tree
+    heuristic), then each camera nothing covers yet along its cheapest path.
+    One search in all, where a search per join was quadratic in the number
+    of components. Components that no path reaches stay apart: they become
+    separate models.
     """
     kept = kept.copy()
+    if not kept.any():
+        return kept
     allowed = allowed | kept
     sub = _masked(adj, allowed)
     if cost is not None:
         sub = sub.tocoo()
         sub = coo_matrix((0.5 * (cost[sub.row] + cost[sub.col]), (sub.row, sub.col)), shape=sub.shape).tocsr()
-    while kept.any():
-        k_adj = _masked(adj, kept)
-        _, lab = connected_components(k_adj, directed=False)
-        main = np.bincount(lab[kept]).argmax()
-        in_main = kept & (lab == main)
-        covered = np.zeros(n, bool)
-        covered[triplets[kept].ravel()] = True
-        target = (kept & ~in_main) | (allowed & ~kept & ~np.all(covered[triplets], axis=1))
-        if not target.any():
-            break
-        dist, pred, _ = dijkstra(sub, directed=False, indices=np.flatnonzero(in_main), unweighted=cost is None,
-                                 min_only=True, return_predecessors=True)
-        reach = np.flatnonzero(target & np.isfinite(dist))
-        if len(reach) == 0:
-            break
-        v = reach[np.argmin(dist[reach])]
-        while v >= 0 and not in_main[v]:
-            if not kept[v]:
-                kept[v] = True
-                reason[v] = "kept: joins the cover (shortest path through the full cover)"
+    dist, pred, source = dijkstra(sub, directed=False, indices=np.flatnonzero(kept), unweighted=cost is None,
+                                  min_only=True, return_predecessors=True)
+    n_comp, comp = connected_components(_masked(adj, kept), directed=False)
+    region = np.where(source >= 0, comp[np.maximum(source, 0)], -1).astype(np.int64)
+    covered = np.zeros(n, bool)
+    covered[triplets[kept].ravel()] = True
+
+    def keep_path(v):
+        while v >= 0 and not kept[v]:
+            kept[v] = covered[triplets[v]] = True
+            reason[v] = "kept: joins the cover (shortest path through the full cover)"
             v = pred[v]
+
+    # bridges: an edge between two regions closes a path between their components
+    e = sub.tocoo()
+    u, v, w = e.row, e.col, np.ones(e.nnz) if cost is None else e.data
+    cross = (u < v) & (region[u] >= 0) & (region[v] >= 0) & (region[u] != region[v])
+    u, v, length = u[cross], v[cross], (dist[u] + w + dist[v])[cross]
+    a, b = np.minimum(region[u], region[v]), np.maximum(region[u], region[v])
+    order = np.lexsort((length, a * n_comp + b))
+    first = order[np.unique((a * n_comp + b)[order], return_index=True)[1]]  # the cheapest bridge per pair
+    tree = minimum_spanning_tree(coo_matrix((length[first], (a[first], b[first])), shape=(n_comp, n_comp))).tocoo()
+    in_tree = np.isin(a[first] * n_comp + b[first], np.minimum(tree.row, tree.col).astype(np.int64) * n_comp
+                      + np.maximum(tree.row, tree.col))
+    for k in first[in_tree]:
+        keep_path(u[k])
+        keep_path(v[k])
+    # cameras nothing covers yet, each along the cheapest path to a triplet that covers it
+    cam, tri = triplets.ravel(), np.repeat(np.arange(len(triplets)), 3)
+    reach = np.isfinite(dist[tri])
+    cam, tri = cam[reach], tri[reach]
+    order = np.lexsort((dist[tri], cam))
+    cams, first = np.unique(cam[order], return_index=True)
+    best = tri[order][first]
+    nearest_first = np.argsort(dist[best], kind="stable")
+    for c, t in zip(cams[nearest_first], best[nearest_first]):
+        if not covered[c]:
+            keep_path(t)
     return kept
 
 
