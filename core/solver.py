@@ -270,13 +270,19 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
         if real.sum() < min_cameras:
             continue
         phase(0.8 + 0.2 * k / len(parts), f"triangulating the points of model {len(models) + 1}")
-        models.append(_model_from_part(graph, tracks, avg, part, real, pair_rotations is not None))
+        shapes = (tc.triplets[part.triplets], tc.C[part.triplets]) if pair_rotations is not None else None
+        models.append(_model_from_part(graph, tracks, avg, part, real, shapes))
     return models
 
 
 def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stitched, real: np.ndarray,
-                     refine_centres: bool = False) -> Model:
-    """One stitched component as a Model; with `refine_centres`, its centres re-solved from all tracks."""
+                     triplet_shapes: tuple[np.ndarray, np.ndarray] | None = None) -> Model:
+    """One stitched component as a Model.
+
+    With `triplet_shapes` (the stitched triplets and their own centres), its
+    centres are also re-solved from all tracks, and a re-solve that keeps the
+    triplets' shapes replaces the stitched centres when it reprojects better.
+    """
     n = graph.n_images
     ids = part.cameras[real]
     registered = np.zeros(n, bool)
@@ -293,14 +299,14 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
         P[ids] = np.linalg.inv(avg.N[ids]) @ part.P[real]
     t = tracks.restrict_images(registered, min_length=2)
     t, X = _triangulated(P, t, registered, avg.N)
-    if refine_centres and len(ids) >= 3 and t.n_tracks:
+    if triplet_shapes is not None and len(ids) >= 3 and t.n_tracks:
         # from the stitched centres, and from BATA rounds (for a stitched model far off): of those that
-        # keep the local baselines, the one whose tracks reproject best wins, the stitched model included
+        # keep the triplets' shapes, the one whose tracks reproject best wins, the stitched model included
         candidates = [(_fit(P, t, X), C[ids], P, t, X)]
         all_tracks = tracks.restrict_images(registered, min_length=2)
         for from_bearings in (False, True):
             C_new = _centres_from_tracks(K, R, C, ids, t, X, from_bearings)
-            if not avg.rank4 and not _keeps_local_baselines(graph.pairs, ids, C[ids], C_new):
+            if not avg.rank4 and not _keeps_triplet_shapes(*triplet_shapes, ids, C_new):
                 continue
             P_new = P.copy()
             P_new[ids] = projection_from_pose(K[ids], R[ids], C_new)
@@ -320,36 +326,42 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
     return clean(model, max_error_px=max(8.0, 3.0 * float(np.median(observation_errors(model, X)))) if len(X) else 8.0)
 
 
-LOCAL_BASELINE_FACTOR = 3.0
+SHAPE_FACTOR = 3.0
 
 
-def _keeps_local_baselines(pairs: np.ndarray, ids: np.ndarray, C_old: np.ndarray, C_new: np.ndarray) -> bool:
-    """Whether re-solved centres keep each camera's baselines to its verified pairs within a factor of 3.
+def _keeps_triplet_shapes(triplets: np.ndarray, local_C: np.ndarray, ids: np.ndarray, C_new: np.ndarray) -> bool:
+    """Whether re-solved centres keep each camera's triplets' shapes, within a factor of 3.
 
-    The re-solve is there to undo scale drift along a chain, which changes the
-    baselines slowly; the stitched model's local baselines come straight from
-    its triplets (log-ratio errors near 0.01 on KITTI trajectories). A camera
-    whose baselines shrink or grow threefold against the common scale is one
-    that the angle cost let clump (it cannot see a collapse: on a 500-camera
-    KITTI trajectory it pulled the 50 cameras of a curve onto one point while
-    reprojecting better than the stitched model). Not for R4: its cover is one
-    chain of consecutive triplets with nothing to check a triplet's scale
-    against, and on 45 KITTI cameras its stitched baselines were off
-    threefold where the re-solve set them right (3 m to 5 mm).
+    A triplet's shape is the ratios of its three baselines, which its own
+    recovery measures well (log-ratio errors near 0.01 on KITTI trajectories)
+    and which no drift of the scale along a chain changes. The angle cost of
+    the re-solve cannot see cameras clump: on a 500-camera KITTI trajectory it
+    pulled the 50 cameras of a curve onto one point while reprojecting better
+    than the stitched model. Such a camera's triplets change shape many times
+    over, so a re-solve in which any camera's median triplet changes a
+    baseline ratio by more than 3x is refused. The triplets are the
+    reference, not the stitched model: where stitching misplaced cameras
+    (2000 KITTI cameras, 28.6 m off), the re-solve that put them right (2.1 m)
+    changes their baselines to their neighbours manyfold and must pass.
+    Not for R4 (the caller's choice): its cover is one chain of consecutive
+    triplets whose shapes carry the rank-4 blocks' errors (on 45 KITTI
+    cameras its stitched baselines were off threefold where the re-solve set
+    them right, 3 m to 5 mm).
     """
-    pos = np.searchsorted(ids, pairs)
-    ok = np.all(ids[np.minimum(pos, len(ids) - 1)] == pairs, axis=1)
-    a, b = pos[ok, 0], pos[ok, 1]
-    old = np.linalg.norm(C_old[a] - C_old[b], axis=1)
-    new = np.linalg.norm(C_new[a] - C_new[b], axis=1)
-    good = (old > 0) & (new > 0)
-    if not good.any():
+    pos = np.searchsorted(ids, triplets)
+    placed = np.all(ids[np.minimum(pos, len(ids) - 1)] == triplets, axis=1)  # virtual nodes are not in ids
+    pos, local_C = pos[placed], local_C[placed]
+    a, b = np.array([0, 1, 0]), np.array([1, 2, 2])
+    old = np.linalg.norm(local_C[:, a] - local_C[:, b], axis=2)
+    new = np.linalg.norm(C_new[pos[:, a]] - C_new[pos[:, b]], axis=2)
+    sound = np.all(old > 0, axis=1)
+    if not sound.any() or not new.max() > 0:
         return False
-    r = np.log(new[good] / old[good])
-    r -= np.median(r)
-    cams = np.r_[a[good], b[good]]
-    per_camera = group_median(cams, np.r_[r, r][:, None], np.unique(cams))
-    return bool(np.all(np.abs(per_camera) <= np.log(LOCAL_BASELINE_FACTOR)))
+    new = np.maximum(new, 1e-9 * new.max())  # two centres that now coincide: a billionfold change
+    change = np.ptp(np.log(new[sound] / old[sound]), axis=1)
+    cams = pos[sound].ravel()
+    per_camera = group_median(cams, np.repeat(change, 3)[:, None], np.unique(cams))
+    return bool(np.all(per_camera <= np.log(SHAPE_FACTOR)))
 
 
 def _fit(P: np.ndarray, t: Tracks, X: np.ndarray) -> float:

@@ -4,7 +4,7 @@ import numpy as np
 
 from core.geometry import rotation_about, rotation_angle_deg, skew
 from core.recovery.euclidean import relative_poses
-from core.solver import _keeps_local_baselines
+from core.solver import _keeps_triplet_shapes
 
 
 def _forward_pair(rng, k=200):
@@ -36,13 +36,37 @@ def test_a_known_rotation_is_kept_and_decides_the_sign_of_t():
     assert rotation_angle_deg(R_own[0].T @ R_off) < 1e-6
 
 
+def _chain_triplets(C):
+    """Consecutive and skip-one triplets of a chain, with their own centres (each in its own frame and scale)."""
+    n = len(C)
+    tri = np.array([(i, i + 1, i + 2) for i in range(n - 2)] + [(i, i + 1, i + 3) for i in range(n - 3)])
+    rng = np.random.default_rng(1)
+    frames = [rotation_about(rng.normal(size=3), rng.uniform(0, np.pi)) for _ in tri]
+    local = np.stack([rng.uniform(0.2, 5.0) * (C[t] - C[t[0]]) @ Q.T + rng.normal(size=3) for t, Q in zip(tri, frames)])
+    return tri, local
+
+
 def test_clumped_centres_are_refused_and_drift_is_not():
     n = 60
     C = np.c_[np.zeros(n), np.zeros(n), np.arange(n, dtype=float)]
     ids = np.arange(n)
-    pairs = np.array([(i, j) for i in range(n) for j in range(i + 1, min(n, i + 4))])
+    tri, local = _chain_triplets(C)
     drift = C * np.exp(np.linspace(0, 0.5, n))[:, None]  # the scale drifts by 65 % along the chain
-    assert _keeps_local_baselines(pairs, ids, C, 7.0 * drift)
+    assert _keeps_triplet_shapes(tri, local, ids, 7.0 * drift)
     clumped = C.copy()
     clumped[:10] = clumped[10] - 0.01 * (10 - np.arange(10))[:, None] * np.array([0, 0, 1.0])
-    assert not _keeps_local_baselines(pairs, ids, C, clumped)
+    assert not _keeps_triplet_shapes(tri, local, ids, clumped)
+    onto_one_point = C.copy()
+    onto_one_point[20:30] = C[25]
+    assert not _keeps_triplet_shapes(tri, local, ids, onto_one_point)
+
+
+def test_the_true_centres_pass_with_each_triplet_in_its_own_frame():
+    """The reference is the triplets' own geometry, whatever their frames and scales, not a stitched model
+    (which may have misplaced the cameras that the re-solve puts right)."""
+    n = 60
+    C = np.c_[np.zeros(n), np.zeros(n), np.arange(n, dtype=float)]
+    tri, local = _chain_triplets(C)
+    assert _keeps_triplet_shapes(tri, local, np.arange(n), C)
+    # virtual nodes (ids not among the registered images) are left out of the check
+    assert _keeps_triplet_shapes(np.r_[tri, [[0, 1, 99]]], np.r_[local, local[:1]], np.arange(n), C)
