@@ -332,21 +332,19 @@ SHAPE_FACTOR = 3.0
 def _keeps_triplet_shapes(triplets: np.ndarray, local_C: np.ndarray, ids: np.ndarray, C_new: np.ndarray) -> bool:
     """Whether re-solved centres keep each camera's triplets' shapes, within a factor of 3.
 
-    A triplet's shape is the ratios of its three baselines, which its own
-    recovery measures well (log-ratio errors near 0.01 on KITTI trajectories)
-    and which no drift of the scale along a chain changes. The angle cost of
-    the re-solve cannot see cameras clump: on a 500-camera KITTI trajectory it
-    pulled the 50 cameras of a curve onto one point while reprojecting better
-    than the stitched model. Such a camera's triplets change shape many times
-    over, so a re-solve in which any camera's median triplet changes a
-    baseline ratio by more than 3x is refused. The triplets are the
-    reference, not the stitched model: where stitching misplaced cameras
-    (2000 KITTI cameras, 28.6 m off), the re-solve that put them right (2.1 m)
-    changes their baselines to their neighbours manyfold and must pass.
-    Not for R4 (the caller's choice): its cover is one chain of consecutive
-    triplets whose shapes carry the rank-4 blocks' errors (on 45 KITTI
-    cameras its stitched baselines were off threefold where the re-solve set
-    them right, 3 m to 5 mm).
+    A triplet's shape (the ratios of its three baselines) is what its own
+    recovery measures well, and no drift of scale along a chain changes it.
+    The angle cost of the re-solve cannot see cameras clump: on a 500-camera
+    KITTI trajectory it pulled the 50 cameras of a curve onto one point and
+    still reprojected better. Such cameras' triplets change shape manyfold,
+    so a re-solve is refused when any camera's median triplet changes a
+    baseline ratio by more than 3x. The reference is the triplets and not
+    the stitched model, whose misplaced cameras a good re-solve moves
+    (2000 KITTI cameras: 28.6 m to 2.1 m, refused by a check against the
+    stitched baselines). Not for R4 (the caller's choice): the shapes of
+    its rank-4 triplets are not to be trusted (with the check, R4 on 45
+    KITTI cameras stayed 3.0 m off instead of 5 mm, and on the mixed scene
+    5.5 m instead of 11 mm).
     """
     pos = np.searchsorted(ids, triplets)
     placed = np.all(ids[np.minimum(pos, len(ids) - 1)] == triplets, axis=1)  # virtual nodes are not in ids

@@ -35,10 +35,10 @@ forward motion it can bunch the cameras with the points far off (from VC's
 good start on 500 cameras it gave 14 m where the angle solve alone gave
 121 m, and neither is right). So the caller tries both starts and keeps
 whichever, the stitched model included, reprojects best; for VC and GESFM
-only among the re-solves that keep every camera's baselines within a factor
-of 3 of the stitched ones: the angle cost cannot see cameras clump (on that
-trajectory both starts pulled the 50 cameras of a curve onto one point, and
-still reprojected better than the stitched model).
+only among the re-solves that keep every camera's triplets' shapes within a
+factor of 3: the angle cost cannot see cameras clump (on that trajectory
+both starts pulled the 50 cameras of a curve onto one point, and still
+reprojected better than the stitched model).
 """
 
 from __future__ import annotations
