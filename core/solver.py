@@ -346,8 +346,7 @@ def _keeps_triplet_shapes(triplets: np.ndarray, local_C: np.ndarray, ids: np.nda
     KITTI cameras stayed 3.0 m off instead of 5 mm, and on the mixed scene
     5.5 m instead of 11 mm).
     """
-    pos = np.searchsorted(ids, triplets)
-    placed = np.all(ids[np.minimum(pos, len(ids) - 1)] == triplets, axis=1)  # virtual nodes are not in ids
+    pos, placed = _positions_in(ids, triplets)  # virtual nodes are not in ids
     pos, local_C = pos[placed], local_C[placed]
     a, b = np.array([0, 1, 0]), np.array([1, 2, 2])
     old = np.linalg.norm(local_C[:, a] - local_C[:, b], axis=2)
@@ -360,6 +359,12 @@ def _keeps_triplet_shapes(triplets: np.ndarray, local_C: np.ndarray, ids: np.nda
     cams = pos[sound].ravel()
     per_camera = group_median(cams, np.repeat(change, 3)[:, None], np.unique(cams))
     return bool(np.all(per_camera <= np.log(SHAPE_FACTOR)))
+
+
+def _positions_in(ids: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions of node ids `rows` (k, m) in sorted `ids`, and which rows have all their nodes there."""
+    pos = np.searchsorted(ids, rows)
+    return pos, np.all(ids[np.minimum(pos, len(ids) - 1)] == rows, axis=1)
 
 
 def _fit(P: np.ndarray, t: Tracks, X: np.ndarray) -> float:
@@ -394,8 +399,7 @@ def _measured_rotations(graph: ViewGraph, owner, xi, xj, min_inliers: int):
 
 def _averaged_rotations(ids: np.ndarray, R: np.ndarray, i: np.ndarray, j: np.ndarray, R_ij: np.ndarray) -> np.ndarray:
     """Rotations of the nodes `ids` (sorted; virtual ones too), averaged over the image pairs among them, from R."""
-    pos = np.searchsorted(ids, np.c_[i, j])
-    both = np.all(ids[np.minimum(pos, len(ids) - 1)] == np.c_[i, j], axis=1)
+    pos, both = _positions_in(ids, np.c_[i, j])
     return average_rotations(R, pos[both, 0], pos[both, 1], R_ij[both])[0]
 
 

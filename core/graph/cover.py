@@ -278,21 +278,22 @@ def _connect(kept: np.ndarray, allowed: np.ndarray, adj, triplets: np.ndarray, n
     cross = (u < v) & (region[u] >= 0) & (region[v] >= 0) & (region[u] != region[v])
     u, v, length = u[cross], v[cross], (dist[u] + w + dist[v])[cross]
     a, b = np.minimum(region[u], region[v]), np.maximum(region[u], region[v])
-    order = np.lexsort((length, a * n_comp + b))
-    first = order[np.unique((a * n_comp + b)[order], return_index=True)[1]]  # the cheapest bridge per pair
-    tree = minimum_spanning_tree(coo_matrix((length[first], (a[first], b[first])), shape=(n_comp, n_comp))).tocoo()
-    in_tree = np.isin(a[first] * n_comp + b[first], np.minimum(tree.row, tree.col).astype(np.int64) * n_comp
-                      + np.maximum(tree.row, tree.col))
-    for k in first[in_tree]:
+    key = a * n_comp + b
+    order = np.lexsort((length, key))
+    cheapest = order[np.unique(key[order], return_index=True)[1]]  # the cheapest bridge per pair of components
+    tree = minimum_spanning_tree(coo_matrix((length[cheapest], (a[cheapest], b[cheapest])),
+                                            shape=(n_comp, n_comp))).tocoo()
+    tree_key = np.minimum(tree.row, tree.col).astype(np.int64) * n_comp + np.maximum(tree.row, tree.col)
+    for k in cheapest[np.isin(key[cheapest], tree_key)]:
         keep_path(u[k])
         keep_path(v[k])
     # cameras nothing covers yet, each along the cheapest path to a triplet that covers it
     cam, tri = triplets.ravel(), np.repeat(np.arange(len(triplets)), 3)
     reach = np.isfinite(dist[tri])
     cam, tri = cam[reach], tri[reach]
-    order = np.lexsort((dist[tri], cam))
-    cams, first = np.unique(cam[order], return_index=True)
-    best = tri[order][first]
+    by_camera = np.lexsort((dist[tri], cam))
+    cams, nearest = np.unique(cam[by_camera], return_index=True)
+    best = tri[by_camera][nearest]
     nearest_first = np.argsort(dist[best], kind="stable")
     for c, t in zip(cams[nearest_first], best[nearest_first]):
         if not covered[c]:
