@@ -1,6 +1,7 @@
 """Outlier tensors: with 20 % of the pairwise tensors replaced by random rank-2 matrices,
 VC and R4 still register every camera, and stay close to the clean result."""
 
+from copy import deepcopy
 from dataclasses import replace
 
 import numpy as np
@@ -59,13 +60,25 @@ def test_outlier_tensors_are_rejected(method, seed):
     assert results[0.2] < 4 * results[0.0] + 0.01
 
 
-def test_outlier_tensors_uncalibrated_still_register_everything():
+def test_outlier_tensors_uncalibrated_still_register_everything_whatever_the_rounding():
     scene, graph = prepare(dict(layout="kitti", n_cameras=20, n_points=2000), 0.5, 0.0, 0)
     graph.K, graph.E = None, None
     corrupt(graph, 0.2, seed=1)
-    cover, models = solve(graph, "vc")
-    assert len(models) == 1 and models[0].n_registered == 20
-    assert models[0].mean_reprojection_error() < 5.0  # before BA; measured 2.65 px (1.09 clean)
+    errors = []
+    for perturb in (False, True):
+        g = deepcopy(graph)
+        if perturb:  # what other BLAS kernels change: the signs of F and of SVD vectors, the last digits
+            rng = np.random.default_rng(0)
+            g.F[rng.random(len(g.F)) < 0.5] *= -1
+            g.keypoints = [k + 1e-9 * rng.normal(size=k.shape) for k in g.keypoints]
+        cover, models = solve(g, "vc")
+        assert len(models) == 1 and models[0].n_registered == 20
+        errors.append(models[0].mean_reprojection_error())
+    # before BA; measured 1.269 px both ways (1.28 clean). Before the fix of issue 13 the frame of the
+    # collinear triplets followed those signs: 1.7 px here, 17-21 px under OpenBLAS's Haswell and
+    # Prescott kernels, and 1.5-97 px over 20 such perturbations.
+    assert errors[0] < 5.0
+    assert abs(errors[1] - errors[0]) < 1e-3 * errors[0]
 
 
 def test_a_fixed_seed_gives_the_same_result():

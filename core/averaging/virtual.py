@@ -23,7 +23,7 @@ import numpy as np
 
 from ..geometry import skew
 from ..recovery.euclidean import relative_poses
-from ..recovery.projective import cameras_collinear_canonical, collinear_basis, solve_third_camera
+from ..recovery.projective import cameras_collinear_canonical, collinear_basis, solve_third_camera, tensor_equations
 from .nview import PairBlocks
 
 
@@ -126,9 +126,10 @@ def build_virtual_cameras(n_images: int, anchor: np.ndarray, triplets: np.ndarra
         A = np.stack([R[remap[tp[:, 0]]], np.repeat(np.eye(3)[None], V, 0), np.swapaxes(R[remap[tp[:, 2]]], 1, 2)], 1)
     else:
         M = blocks.triplet_matrices(triplets)
-        Pa, Pb, Mc, ec = cameras_collinear_canonical(M)
         owner, xa, xb, xc = tri_corr
-        a = solve_third_camera(Pa, Pb, Mc, collinear_basis(ec), owner, xa, xb, xc, V)
+        Pa, Pb, Mc, ec = cameras_collinear_canonical(M, owner, xa, xb)
+        tensor = tensor_equations(Pa, Mc, ec, np.swapaxes(M[:, 0:3, 6:9], 1, 2))
+        a = solve_third_camera(Pa, Pb, Mc, collinear_basis(ec), owner, xa, xb, xc, V, tensor=tensor)
         Pc = Mc + ec[:, :, None] * a[:, None, :]
         A = np.stack([Pa[:, :, :3], Pb[:, :, :3], Pc[:, :, :3]], 1)
     T = skew(xs_norm) @ A  # (V, 3, 3, 3): F_iX for i = a, b, c

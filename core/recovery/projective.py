@@ -87,12 +87,14 @@ def null_left(F: np.ndarray) -> np.ndarray:
     return u[..., :, 2]
 
 
-def cameras_collinear_canonical(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def cameras_collinear_canonical(M: np.ndarray, owner: np.ndarray, xa: np.ndarray, xb: np.ndarray
+                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The a-independent part of the collinear triplet cameras.
 
     Returns P_a (m, 3, 4), P_b = [I | 0] (m, 3, 4), the fixed part M_c
     (m, 3, 4) and e_c (m, 3) of the third camera P_c = M_c + e_c a^T, in a
-    frame where every camera is finite.
+    frame where every camera is finite. `owner` (k,) and the matches xa, xb
+    (k, 3) in views a and b (homogeneous, normalised) choose that frame.
     """
     m = len(M)
     Fab = M[:, 0:3, 3:6]
@@ -102,15 +104,42 @@ def cameras_collinear_canonical(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     Pa = np.concatenate([skew(ea) @ Fab, ea[..., None]], axis=-1)
     Pb = np.concatenate([np.repeat(np.eye(3)[None], m, 0), np.zeros((m, 3, 1))], axis=-1)
     Mc = np.concatenate([skew(ec) @ Fcb, np.zeros((m, 3, 1))], axis=-1)
-    # In this (Hartley-Zisserman) frame the centre of P_a lies on the plane at
-    # infinity. Move that plane to p^T X + w = 0 with p the epipole of a in
-    # image b (the null vector of [e_a]x F_ab): all three cameras become
-    # finite, P_b stays [I | 0], and P_c keeps the form M_c + e_c a^T.
+    # In this (Hartley-Zisserman) frame the centre (p, 0) of P_a lies on the plane at infinity,
+    # p the right null vector of F_ab. Moving that plane to s p^T X + w = 0 makes all three
+    # cameras finite, keeps P_b = [I | 0] and P_c of the form M_c + e_c a^T.
     _, _, vt = np.linalg.svd(Fab)
-    p = vt[:, 2, :]
+    p = vt[:, 2, :] * _front_side(Pa, p=vt[:, 2, :], owner=owner, xa=xa, xb=xb)[:, None]
     Hinv = np.repeat(np.eye(4)[None], m, 0)
     Hinv[:, 3, :3] = -p
     return Pa @ Hinv, Pb, Mc @ Hinv, ec
+
+
+def _front_side(Pa: np.ndarray, p: np.ndarray, owner: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    """The sign s (m,) of the plane s p^T X + w = 0 that keeps the matches in front of both cameras.
+
+    The two signs give two different frames, and the virtual cameras built
+    in them (eq. 6 takes V_i from this frame) are two different cameras.
+    With -s the new plane at infinity runs between the centres of a and b,
+    through the scene. The sign of p is whatever the SVD returns, and so is
+    that of the averaged F_ab: letting them pick the frame made the
+    uncalibrated outlier test 1.7 px on one BLAS and 17-21 px on others
+    (issue 13). Cheirality picks it instead: in the right frame a match's
+    depths in a and b, sign(det A_a) w_a and w_b, have the same sign
+    (Hartley and Zisserman, section 21.6). The product does not depend on
+    the signs of p, F_ab, e_a, or the triangulated X; the majority of all
+    the triplet's matches decides.
+    """
+    m = len(Pa)
+    s = np.ones(m)
+    if len(owner) == 0:
+        return s
+    X = triangulate_two(Pa[owner], np.broadcast_to(np.c_[np.eye(3), np.zeros(3)], (len(owner), 3, 4)), xa, xb)
+    wa = np.einsum("kj,kj->k", Pa[owner, 2], X)
+    wb = X[:, 2]
+    A_plus = Pa[:, :, :3] - Pa[:, :, 3:] * p[:, None, :]  # the left block of P_a in the frame s = +1
+    det = np.linalg.det(A_plus)
+    vote = np.bincount(owner, weights=np.sign(det[owner] * wa * wb), minlength=m)
+    return np.where(vote < 0, -1.0, 1.0)
 
 
 def triangulate_two(P1: np.ndarray, P2: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
@@ -124,7 +153,7 @@ def triangulate_two(P1: np.ndarray, P2: np.ndarray, x1: np.ndarray, x2: np.ndarr
     return vt[:, -1]
 
 
-def solve_third_camera(Pa, Pb, Mc, B, owner, xa, xb, xc, n_triplets: int, robust_rounds: int = 3):
+def solve_third_camera(Pa, Pb, Mc, B, owner, xa, xb, xc, n_triplets: int, robust_rounds: int = 3, tensor=None):
     """Least squares for the free parameters theta (m, L) of P_c = M_c + sum_l theta_l B_l.
 
     Each 3-view correspondence k of triplet owner[k] (normalised homogeneous
@@ -133,7 +162,9 @@ def solve_third_camera(Pa, Pb, Mc, B, owner, xa, xb, xc, n_triplets: int, robust
     collinear triplets have B_l = e_c e_l^T (L = 4); calibrated ones have a
     single B = [0 | R_c d] for the position along the line. Gauss-Newton
     steps on the original rows keep full accuracy, and Cauchy reweighting
-    damps wrong matches.
+    damps wrong matches. `tensor` = (A, rhs) (m, 10, L), (m, 10) adds the
+    averaged F_ca's equations (`tensor_equations`), as much weight in all as
+    the triplet's matches.
     """
     X = triangulate_two(Pa[owner], Pb[owner], xa, xb)
     q = np.cross(xc, np.einsum("kij,kj->ki", Mc[owner], X))  # (k, 3)
@@ -151,10 +182,30 @@ def solve_third_camera(Pa, Pb, Mc, B, owner, xa, xb, xc, n_triplets: int, robust
         g = np.zeros((n_triplets, L))
         np.add.at(A, owner, np.einsum("kli,kni->kln", J, J) * weight[:, None, None])
         np.add.at(g, owner, np.einsum("kli,ki->kl", J, r) * weight[:, None])
+        _add_tensor_term(A, g, theta, tensor, np.bincount(owner, minlength=n_triplets))
         tr = np.trace(A, axis1=1, axis2=2)
         A += (1e-14 * np.maximum(tr, 1e-300))[:, None, None] * np.eye(L)
         theta = theta - np.linalg.solve(A, g[..., None])[..., 0]
-    return refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc)
+    return refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc, tensor=tensor)
+
+
+def _add_tensor_term(A, g, theta, tensor, count):
+    """Add the tensor equations to normal equations A (m, L, L), g (m, L) at theta, weighted by count / 10."""
+    if tensor is None:
+        return
+    At, rhs = tensor
+    w = (count / At.shape[1])[:, None, None]
+    A += w * (np.swapaxes(At, 1, 2) @ At)
+    g += w[:, :, 0] * np.einsum("mri,mr->mi", At, np.einsum("mri,mi->mr", At, theta) - rhs)
+
+
+def _tensor_cost(theta, tensor, count):
+    """Per triplet, the tensor equations' squared residual with the same weight, over the match count."""
+    if tensor is None:
+        return 0.0
+    At, rhs = tensor
+    r = np.einsum("mri,mi->mr", At, theta) - rhs
+    return np.sum(r ** 2, axis=1) / At.shape[1]
 
 
 def triangulate_views(P: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -200,7 +251,8 @@ def _three_view_residuals(Pa, Pb, Pc, owner, xs):
     return r.reshape(len(owner), 6)
 
 
-def refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc, iterations: int = 8, max_matches: int = 64):
+def refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc, iterations: int = 8, max_matches: int = 64,
+                        tensor=None):
     """Polish theta by Levenberg-Marquardt on the geometric 3-view reprojection error.
 
     The linear estimate minimises an algebraic error with X triangulated
@@ -212,6 +264,7 @@ def refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc, iterations: int
     that do not lower its cost are rejected and damped. At most
     `max_matches` matches per triplet take part: a handful of parameters
     needs no more, and the cost stays linear in the number of triplets.
+    `tensor` (see `solve_third_camera`) keeps the averaged F_ca in the cost.
     """
     m, L = theta.shape
     if len(owner) == 0:
@@ -230,16 +283,17 @@ def refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc, iterations: int
     scale = np.maximum(1.4826 * np.median(e), 1e-9)
     count = np.maximum(np.bincount(owner, minlength=m), 1)
 
-    def cost(r):
+    def cost(r, th):
         e2 = np.sum(r ** 2, axis=1)
-        return np.bincount(owner, weights=np.log1p(e2 / scale ** 2), minlength=m) / count
+        return (np.bincount(owner, weights=np.log1p(e2 / scale ** 2), minlength=m)
+                + _tensor_cost(th, tensor, count) / scale ** 2 * count) / count
 
-    c = cost(r)
+    c = cost(r, theta)
     if L == 1:  # a position along the line: a coarse search in log scale first, robust to a bad start
         for factor in np.exp(np.linspace(-3.0, 3.0, 13)):
             cand = theta * factor
             r_new = residuals(cand)
-            c_new = cost(r_new)
+            c_new = cost(r_new, cand)
             better = c_new < c
             theta = np.where(better[:, None], cand, theta)
             r = np.where(better[owner][:, None], r_new, r)
@@ -253,12 +307,13 @@ def refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc, iterations: int
         g = np.zeros((m, L))
         np.add.at(A, owner, np.einsum("kil,kin->kln", J, J) * wgt[:, None, None])
         np.add.at(g, owner, np.einsum("kil,ki->kl", J, r) * wgt[:, None])
+        _add_tensor_term(A, g, theta, tensor, count)
         diag = np.einsum("mll->ml", A)
         A_damped = A + (mu[:, None] * np.maximum(diag, 1e-300))[:, :, None] * np.eye(L)
         step = -np.linalg.solve(A_damped, g[..., None])[..., 0]
         cand = theta + step
         r_new = residuals(cand)
-        c_new = cost(r_new)
+        c_new = cost(r_new, cand)
         better = c_new < c
         gain = np.max(np.where(better, c - c_new, 0.0) / np.maximum(c, 1e-300)) if m else 0.0
         theta = np.where(better[:, None], cand, theta)
@@ -271,12 +326,15 @@ def refine_third_camera(Pa, Pb, Mc, B, theta, owner, xa, xb, xc, iterations: int
     return theta
 
 
-def a_from_fundamental(Pa: np.ndarray, Mc: np.ndarray, ec: np.ndarray, Fca: np.ndarray) -> np.ndarray:
-    """The a of P_c = M_c + e_c a^T that makes (P_c, P_a) agree with F_ca (general position).
+def tensor_equations(Pa: np.ndarray, Mc: np.ndarray, ec: np.ndarray, Fca: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The linear equations A a = rhs (m, 10, 4), (m, 10) that make (P_c, P_a) agree with F_ca.
 
     A camera pair agrees with F when P_c^T F_ca P_a is skew-symmetric (Hartley
-    and Zisserman, result 9.12): 10 equations, linear in a, solved by least
-    squares per triplet. (The pair (c, b) agrees for every a by construction.)
+    and Zisserman, result 9.12): its 10 symmetric entries vanish, linear in a
+    for P_c = M_c + e_c a^T. (The pair (c, b) agrees for every a by
+    construction.) Each triplet's rows are divided by the size of that
+    product, so that a residual is relative. For exactly collinear centres A
+    is zero: F_ca then says nothing about a, which only 3-view matches fix.
     """
     B = Fca @ Pa  # (m, 3, 4)
     C = np.swapaxes(Mc, 1, 2) @ B  # (m, 4, 4)
@@ -285,10 +343,11 @@ def a_from_fundamental(Pa: np.ndarray, Mc: np.ndarray, ec: np.ndarray, Fca: np.n
     rhs = -(C[:, iu, ju] + C[:, ju, iu])  # (m, 10)
     E = np.eye(4)
     A = E[None, iu, :] * g[:, ju, None] + E[None, ju, :] * g[:, iu, None]  # (m, 10, 4)
-    return _lstsq_batched(A, rhs)
+    size = np.maximum(np.linalg.norm(C, axis=(1, 2)), 1e-300)[:, None]
+    return A / size[:, :, None], rhs / size
 
 
-def _lstsq_batched(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+def lstsq_batched(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Least squares per batch through the normal equations, rows pre-scaled."""
     s = np.maximum(np.linalg.norm(A, axis=2, keepdims=True), 1e-300)
     A, b = A / s, b / s[..., 0]

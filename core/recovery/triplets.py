@@ -14,8 +14,8 @@ import numpy as np
 from ..averaging.nview import PairBlocks
 from ..geometry import fundamental_from_cameras, skew
 from .euclidean import relative_poses, triplet_poses
-from .projective import (a_from_fundamental, cameras_collinear_canonical, cameras_general, collinear_basis,
-                         refine_third_camera, solve_third_camera)
+from .projective import (cameras_collinear_canonical, cameras_general, collinear_basis, lstsq_batched,
+                         refine_third_camera, solve_third_camera, tensor_equations)
 
 
 @dataclass
@@ -107,8 +107,9 @@ def recover_projective(Y: PairBlocks, triplets: np.ndarray, collinear: np.ndarra
         remap[idx] = np.arange(len(idx))
         keep = remap[owner] >= 0
         o = remap[owner[keep]]
-        Pa, Pb, Mc, ec = cameras_collinear_canonical(M[idx])
+        Pa, Pb, Mc, ec = cameras_collinear_canonical(M[idx], o, xa[keep], xb[keep])
         B = collinear_basis(ec)
+        At, rhs = tensor_equations(Pa, Mc, ec, np.swapaxes(M[idx, 0:3, 6:9], 1, 2))
         a = np.zeros((len(idx), 4))
         c = col[idx]
         if np.any(c):
@@ -116,14 +117,16 @@ def recover_projective(Y: PairBlocks, triplets: np.ndarray, collinear: np.ndarra
             r2 = -np.ones(len(idx), int)
             r2[ci] = np.arange(len(ci))
             k2 = r2[o] >= 0
-            a[ci] = solve_third_camera(Pa[ci], Pb[ci], Mc[ci], B[ci], r2[o[k2]], xa[keep][k2], xb[keep][k2], xc[keep][k2], len(ci))
+            a[ci] = solve_third_camera(Pa[ci], Pb[ci], Mc[ci], B[ci], r2[o[k2]], xa[keep][k2], xb[keep][k2], xc[keep][k2],
+                                       len(ci), tensor=(At[ci], rhs[ci]))
         if np.any(~c):
             gi = np.flatnonzero(~c)
-            a[gi] = a_from_fundamental(Pa[gi], Mc[gi], ec[gi], np.swapaxes(M[idx[gi], 0:3, 6:9], 1, 2))
+            a[gi] = lstsq_batched(At[gi], rhs[gi])
             r2 = -np.ones(len(idx), int)
             r2[gi] = np.arange(len(gi))
             k2 = r2[o] >= 0
-            a[gi] = refine_third_camera(Pa[gi], Pb[gi], Mc[gi], B[gi], a[gi], r2[o[k2]], xa[keep][k2], xb[keep][k2], xc[keep][k2])
+            a[gi] = refine_third_camera(Pa[gi], Pb[gi], Mc[gi], B[gi], a[gi], r2[o[k2]], xa[keep][k2], xb[keep][k2], xc[keep][k2],
+                                        tensor=(At[gi], rhs[gi]))
         Pc = Mc + ec[:, :, None] * a[:, None, :]
         P[idx] = np.stack([Pa, Pb, Pc], axis=1)
     ok = np.all(np.isfinite(P), axis=(1, 2, 3))
