@@ -54,10 +54,13 @@ class CoverOptions:
     bad_error_factor: float = 3.0
     max_error: float = 0.02
     min_inliers: int = 15  # pairs with fewer verified matches take part in no triplet
-    # A pair whose tensor disagrees with the others in (the median of) its triplets is an outlier
+    # A pair whose tensor disagrees with the others in (the lower quartile of) its triplets is an outlier
     # tensor (a wrong two-view model) and is dropped, when its score exceeds bad_error_factor x
-    # the median pair score and this absolute floor.
-    pair_max_inconsistency: float = 0.02
+    # the median pair score and this absolute floor. Chosen where sound and wrong tensors part: on
+    # synthetic scenes (line, kitti, mixed, random; E and F; 0.5 px; 20 % random tensors; 3 seeds)
+    # sound pairs scored at most 0.057 and wrong ones at least 0.12; on the eleven track files 99 %
+    # of the measured pairs score below 0.105.
+    pair_max_inconsistency: float = 0.1
     full_cover_max_edges: int = 20000  # above this, the full cover is a wider tree union
     sequence_order: bool = True  # images may be a sequence in their given order: add its consecutive triplets
 
@@ -179,38 +182,73 @@ def measure_triplets(graph: ViewGraph, triplets: np.ndarray, options: CoverOptio
     return ratio, cos, collinear
 
 
-def screen_pairs(blocks: PairBlocks, pairs: np.ndarray, n: int, options: CoverOptions) -> np.ndarray:
-    """Per pair, the median inconsistency of the triangles it belongs to (NaN: fewer than 2).
+PAIR_QUANTILE = 0.25  # a pair is judged by the consistency of the best quarter of its triangles
 
-    Inconsistency is the spectral energy of a triplet matrix beyond rank 6,
-    which is zero for any consistent triplet, collinear ones included. A
-    wrong tensor spoils every triangle it is in, while a good one sits in
-    consistent triangles with other good ones: the median over a pair's
-    triangles tells the two apart without knowing the cameras.
+
+def screen_pairs(blocks: PairBlocks, kept: np.ndarray, n: int, options: CoverOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Drop outlier tensors: pairs whose triangles are inconsistent. Returns (kept, score) per pair.
+
+    A dropped pair's score is the one it had when it was dropped.
+
+    A triangle's inconsistency is how far its three tensors are from being
+    realised by cameras (`triplet_realisability`), zero for any consistent
+    triplet, collinear ones included. A wrong tensor spoils every triangle
+    it is in, while a good one sits in consistent triangles with other good
+    ones. A pair's score is the lower quartile of its triangles' scores
+    (NaN: fewer than 2): with a fraction f of wrong tensors a good pair
+    keeps (1 - f)^2 of its triangles clean, more than a quarter up to
+    f = 0.5, where a median fails from f = 0.3 on (and did, for good pairs
+    in a corner of the graph with many wrong ones, at f = 0.2). Pairs go
+    worst first, and the scores are taken again over the triangles left, so
+    that once the worst tensors are gone their neighbours' scores clear up.
+    A pair over the limit is dropped only while its images keep more than
+    two pairs: their tensors are all such images have.
     """
-    from ..averaging.nview import triplet_consistency
+    from ..averaging.nview import triplet_realisability
 
+    kept = kept.copy()
     score = np.full(len(blocks.pairs), np.nan)
-    if len(pairs) == 0:
-        return score
-    sub = blocks.pairs[pairs]
-    if len(pairs) > options.full_cover_max_edges:
-        w = np.ones(len(pairs))
-        sub = sub[spanning_tree_union(sub, w, n, 3 * max(options.n_trees_e, options.n_trees_f))]
+    live_pairs = np.flatnonzero(kept)
+    sub = blocks.pairs[live_pairs]
+    if len(live_pairs) > options.full_cover_max_edges:
+        sub = sub[spanning_tree_union(sub, np.ones(len(sub)), n, 3 * max(options.n_trees_e, options.n_trees_f))]
     tri = triangles(sub, n)
     if len(tri) == 0:
-        return score
+        return kept, score
     tp = blocks.triplet_pair_index(tri)
-    c = triplet_consistency(blocks.triplet_matrices(tri), 6)
-    p = tp.ravel()
-    v = np.repeat(c, 3)
+    c = triplet_realisability(blocks.triplet_matrices(tri))
+    dropped_at = np.full(len(blocks.pairs), np.nan)  # a dropped pair keeps the score that dropped it
+    for _ in range(50):
+        whole = np.all(kept[tp], axis=1)
+        score = _lower_quartiles(tp[whole], c[whole], len(blocks.pairs))
+        live = kept & np.isfinite(score)
+        if not live.any():
+            break
+        limit = max(options.pair_max_inconsistency, options.bad_error_factor * float(np.median(score[live])))
+        degree = np.bincount(blocks.pairs[kept].ravel(), minlength=n)
+        over = live & (score > limit) & (degree[blocks.pairs[:, 0]] > 2) & (degree[blocks.pairs[:, 1]] > 2)
+        if not over.any():
+            break
+        drop = over & (score >= 0.5 * score[over].max())
+        dropped_at[drop] = score[drop]
+        kept &= ~drop
+    return kept, np.where(np.isnan(dropped_at), score, dropped_at)
+
+
+def _lower_quartiles(tp: np.ndarray, c: np.ndarray, n_pairs: int) -> np.ndarray:
+    """Per pair, the PAIR_QUANTILE quantile (interpolated) of the scores c of its triangles tp; NaN below 2."""
+    p, v = tp.ravel(), np.repeat(c, 3)
     order = np.lexsort((v, p))
     p, v = p[order], v[order]
     ids, start, count = np.unique(p, return_index=True, return_counts=True)
-    med = 0.5 * (v[start + (count - 1) // 2] + v[start + count // 2])
+    pos = PAIR_QUANTILE * (count - 1)
+    lo = np.floor(pos).astype(int)
+    hi = np.minimum(lo + 1, count - 1)
+    q = v[start + lo] + (pos - lo) * (v[start + hi] - v[start + lo])
+    out = np.full(n_pairs, np.nan)
     ok = count >= 2
-    score[ids[ok]] = med[ok]
-    return score
+    out[ids[ok]] = q[ok]
+    return out
 
 
 def triplet_errors(blocks: PairBlocks, triplets: np.ndarray, method: str, iterations: int) -> np.ndarray:
@@ -355,20 +393,7 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
     else:  # pixel F blocks are badly scaled: score them in Hartley-normalised coordinates
         blocks = normalise_blocks(PairBlocks(n, graph.pairs, graph.F), hartley_normalisers(graph.keypoints, graph.sizes))
     pair_kept = graph.n_inliers >= options.min_inliers  # a weak pair's tensor is unreliable
-    pair_score = np.full(len(graph.pairs), np.nan)
-    for _ in range(10):  # worst first: once the worst tensors are gone, their neighbours' scores clear up
-        pair_score = screen_pairs(blocks, np.flatnonzero(pair_kept), n, options)
-        live = pair_kept & np.isfinite(pair_score)
-        if not live.any():
-            break
-        limit = max(options.pair_max_inconsistency, options.bad_error_factor * float(np.median(pair_score[live])))
-        over = live & (pair_score > limit)
-        # never leave an image with fewer than two pairs: its tensors are all it has
-        degree = np.bincount(graph.pairs[pair_kept].ravel(), minlength=n)
-        over &= (degree[graph.pairs[:, 0]] > 2) & (degree[graph.pairs[:, 1]] > 2)
-        if not over.any():
-            break
-        pair_kept &= ~(over & (pair_score >= 0.5 * pair_score[over].max()))
+    pair_kept, pair_score = screen_pairs(blocks, pair_kept, n, options)
     strong = np.flatnonzero(pair_kept)
     pairs = graph.pairs[strong]
     w = 1.0 / np.maximum(graph.n_inliers[strong], 1)

@@ -99,3 +99,22 @@ def test_triplet_consistency_score():
         N = hartley_normalisers(g.keypoints, g.sizes)
         c = triplet_consistency(normalise_blocks(PairBlocks(5, g.pairs, g.F), N).triplet_matrices(tri))
         assert np.all((c >= lo) & (c <= hi))
+
+
+@pytest.mark.parametrize("layout", ["random", "line"])
+def test_realisability_is_zero_for_consistent_triplets_and_sees_a_wrong_tensor_when_collinear(layout):
+    from core.averaging.nview import triplet_realisability
+
+    s = make_scene(SceneOptions(layout=layout, n_cameras=6, n_points=300, seed=1))
+    g = measure(s, MeasureOptions(exact=True, calibrated=False))
+    N = hartley_normalisers(g.keypoints, g.sizes)
+    B = normalise_blocks(PairBlocks(6, g.pairs, g.F), N)
+    tri = np.array([[0, 1, 2], [1, 3, 4], [0, 2, 5], [2, 3, 5]])
+    assert triplet_realisability(B.triplet_matrices(tri)).max() < 1e-9
+    rng = np.random.default_rng(0)  # a random rank-2 tensor in place of pair (0, 2)
+    U, _, Vt = np.linalg.svd(rng.normal(size=(3, 3)))
+    B.blocks[B.index(0, 2)] = U @ np.diag([0.8, 0.6, 0.0]) @ Vt
+    M = B.triplet_matrices(tri[:1])
+    assert triplet_realisability(M)[0] > 0.05
+    if layout == "line":  # the energy beyond rank 6 hardly sees it: rank 4 leaves two spare dimensions
+        assert triplet_consistency(M)[0] < 0.25 * triplet_realisability(M)[0]
