@@ -9,6 +9,7 @@ track files, synthetic scenes). Each step is a plain function that
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,6 +31,8 @@ from .recovery.stitch import Stitched, group_median, stitch
 from .recovery.triangulate import depths, to_euclidean, triangulate
 from .refine.filtering import clean, observation_errors, pixel_errors
 from .recovery.triplets import recover_euclidean, recover_projective
+
+log = logging.getLogger(__name__)
 
 METHODS = ("auto", "vc", "r4", "gpsfm", "gesfm")
 
@@ -197,6 +200,10 @@ def average_tensors(graph: ViewGraph, cover: TripletCover, virtual: VirtualCamer
     if len(triplets) == 0:
         raise ReconstructionError(f"the {method} cover is empty: no usable triplet of images")
     res = average(blocks, triplets, setting, options.averaging, progress=progress, cancel=cancel)
+    if not res.converged and not (cancel is not None and cancel()):
+        log.warning("the %s averaging stopped at its cap of %d iterations without converging (primal %.1e, dual "
+                    "%.1e, tolerance %.0e): the averaged tensors may still be moving", setting, res.iterations,
+                    res.primal[-1], res.dual[-1], options.averaging.tolerance)
     return Averaged(setting, calibrated, N, blocks, np.sort(triplets, axis=1), collinear, recover, res, virtual)
 
 

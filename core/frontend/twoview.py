@@ -97,9 +97,20 @@ def estimate_pair(xi: np.ndarray, xj: np.ndarray, Ki: np.ndarray | None, Kj: np.
     Returns (F, E, inlier_mask), E None when uncalibrated, or None when no
     model is found. F and E have unit Frobenius norm. Inliers are the matches
     within `threshold_px` (Sampson distance) of the refined model.
+
+    An error inside OpenCV's estimator counts as no model: MAGSAC++ can fail
+    an internal assertion (`!model.empty()` in usac/estimator.cpp) on some
+    CPUs for inputs where it finds nothing, and one pair must not end a run.
     """
     if len(xi) < 8:
         return None
+    try:
+        return _estimate(xi, xj, Ki, Kj, threshold_px, confidence, seed, max_iters, refine)
+    except cv2.error:
+        return None
+
+
+def _estimate(xi, xj, Ki, Kj, threshold_px, confidence, seed, max_iters, refine):
     cv2.setRNGSeed(int(seed) & 0x7FFFFFFF)
     xi = np.ascontiguousarray(xi, dtype=np.float64)
     xj = np.ascontiguousarray(xj, dtype=np.float64)

@@ -25,34 +25,65 @@ from ..graph.tracks import Tracks
 from ..graph.viewgraph import ViewGraph
 
 
-def _loadmat(path: str) -> dict:
-    import scipy.io
+def _loadmat(path: str, conn) -> None:
+    """In the child: read the file and send ("ok", variables) or ("error", message) back."""
+    try:
+        import scipy.io
 
-    return {k: v for k, v in scipy.io.loadmat(path).items() if not k.startswith("__")}
+        conn.send(("ok", {k: v for k, v in scipy.io.loadmat(path).items() if not k.startswith("__")}))
+    except Exception as e:
+        conn.send(("error", str(e)))
+    finally:
+        conn.close()
 
 
-def _load(path: Path) -> dict:
+def _load(path: Path, reader=_loadmat) -> dict:
     """The file's variables, read by scipy in a child process.
 
     scipy's MATLAB reader can die with a segmentation fault on a damaged file
     (found by tests/fuzz); in a child, that costs the child, not the GUI or
-    the run. A fork server keeps the per-file cost to milliseconds.
+    the run. A fork server keeps the per-file cost to milliseconds. A child
+    that dies is reported as such, with how it ended: the file is the likely
+    cause, but a child killed for memory, or one that could not start, dies
+    the same way.
     """
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
+    import signal
 
     method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
     ctx = multiprocessing.get_context(method)
     if method == "forkserver":
         ctx.set_forkserver_preload(["scipy.io"])  # takes effect when the server starts, once per process
+    receive, send = ctx.Pipe(duplex=False)
+    child = ctx.Process(target=reader, args=(str(path), send), daemon=True)
+    child.start()
+    send.close()
     try:
-        with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
-            return pool.submit(_loadmat, str(path)).result()
-    except BrokenProcessPool:
-        raise InputError(f"{path}: not a MATLAB track file (the reader crashed on it: the file is damaged)") from None
-    except Exception as e:
-        raise InputError(f"{path}: not a MATLAB track file that scipy can read ({e})") from None
+        kind, payload = receive.recv()
+    except EOFError:
+        child.join()
+        died = f"{path}: the worker process reading it died ({_ending(child.exitcode)}) before it finished"
+        if child.exitcode is not None and -child.exitcode in (signal.SIGSEGV, signal.SIGBUS, signal.SIGABRT):
+            raise InputError(died + "; scipy's MATLAB reader dies like this on a damaged file") from None
+        raise RuntimeError(died) from None  # not the file's doing: a worker that could not start, or was killed
+    finally:
+        receive.close()
+        child.join()
+    if kind == "error":
+        raise InputError(f"{path}: not a MATLAB track file that scipy can read ({payload})")
+    return payload
+
+
+def _ending(exitcode: int | None) -> str:
+    """How a child process ended, in words: 'killed by SIGSEGV', 'exit code 1'."""
+    import signal
+
+    if exitcode is not None and exitcode < 0:
+        try:
+            return f"killed by {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"killed by signal {-exitcode}"
+    return f"exit code {exitcode}"
 
 
 def _array(path: Path, data: dict, key: str) -> np.ndarray:

@@ -82,3 +82,19 @@ def test_irls_downweights_triplets_with_an_outlier_tensor(rng):
     has_bad = np.array([{3, 4} <= set(t) for t in tri])
     assert has_bad.any()
     assert res.weights[has_bad].max() < res.weights[~has_bad].min()
+
+
+def test_averaging_that_hits_its_cap_says_so_in_the_log(caplog):
+    from dataclasses import replace
+
+    from core.benchmark.synthetic import prepare
+    from core.graph.cover import build_cover
+    from core.solver import SolverOptions, average_tensors
+
+    _, g = prepare(dict(layout="random", n_cameras=8, n_points=600), 1.0, 0.0, 0)
+    cover = build_cover(g, "gesfm")
+    options = replace(SolverOptions(), averaging=AveragingOptions(max_iterations=3))
+    with caplog.at_level("WARNING", logger="core.solver"):
+        avg = average_tensors(g, cover, None, options)
+    assert not avg.result.converged
+    assert any("stopped at its cap of 3 iterations without converging" in r.getMessage() for r in caplog.records)

@@ -79,3 +79,25 @@ def test_bad_files_are_input_errors(tmp_path):
         read_tracks_mat(tmp_path / "missing.mat")
     g, _ = read_tracks_mat(_save(tmp_path / "ok.mat", M=M, FN=FN))
     assert len(g.pairs) == 1 and tuple(g.pairs[0]) == (0, 1)
+
+
+def _crash(path, conn):  # a reader that dies as scipy's does on some damaged files
+    import os
+    import signal
+
+    os.kill(os.getpid(), signal.SIGSEGV)
+
+
+def _cannot_start(path, conn):
+    raise SystemExit(1)
+
+
+def test_a_reader_that_dies_is_reported_as_a_dead_worker(tmp_path):
+    from core.io.tracks_mat import _load
+
+    path = tmp_path / "any.mat"
+    path.write_bytes(b"MATLAB 5.0")
+    with pytest.raises(InputError, match=r"worker process reading it died \(killed by SIGSEGV\).*damaged file"):
+        _load(path, reader=_crash)
+    with pytest.raises(RuntimeError, match=r"worker process reading it died \(exit code 1\)"):
+        _load(path, reader=_cannot_start)
