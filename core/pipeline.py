@@ -101,7 +101,7 @@ class Result:
                         **_focal_info(m)}
                        for m in self.models],
             "unregistered": [g.names[i] for i in np.flatnonzero(~_registered(self.models, g.n_images))],
-            "n_pairs": int(len(g.pairs)), "n_tracks": int(self.inputs.tracks.n_tracks),
+            "n_pairs": int(len(g.pairs)), "pairs": _pair_counts(g), "n_tracks": int(self.inputs.tracks.n_tracks),
             "bundle_adjustment": self.options.bundle_adjustment, "seed": self.options.seed,
             "notes": self.notes,
         }
@@ -114,6 +114,15 @@ def _mean_error(models: list[Model]) -> float:
     e = [m.reprojection_errors() for m in models]
     e = np.concatenate(e) if e else np.zeros(0)
     return float(e.mean()) if len(e) else float("nan")
+
+
+def _pair_counts(g: ViewGraph) -> dict:
+    """Image pairs tried, verified (a two-view model with enough inliers), and left out unverified or without a baseline."""
+    no_baseline = len(g.info.get("no_baseline_pairs", []))
+    verified = int(len(g.pairs)) + no_baseline
+    tried = int(g.info.get("n_pairs_tried", verified))
+    return {"tried": tried, "verified": verified, "not_verified": tried - verified, "no_baseline": no_baseline,
+            "used": int(len(g.pairs))}
 
 
 def _registered(models, n):

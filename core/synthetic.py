@@ -294,6 +294,7 @@ def measure(scene: Scene, m: MeasureOptions = MeasureOptions()) -> ViewGraph:
                  None if K is None else K[j], m.ransac_threshold_px, s)
                 for (i, j), mt, s in zip(pairs, matches, seeds)]
         results = parallel_map(_ransac_pair, jobs, threads=m.threads)
+    n_tried = len(results)
     kept = [p for p, res in enumerate(results) if res is not None and res[2].sum() >= 8]
     inliers = [matches[p][results[p][2]] for p in kept]
     putative = [matches[p] for p in kept]
@@ -310,7 +311,7 @@ def measure(scene: Scene, m: MeasureOptions = MeasureOptions()) -> ViewGraph:
         K=None if K is None else K.copy(),
         E=np.array(Es).reshape(-1, 3, 3) if m.calibrated else None,
         putative=putative,
-        info={"source": "synthetic", "layout": scene.options.layout},
+        info={"source": "synthetic", "layout": scene.options.layout, "n_pairs_tried": n_tried},
     )
 
 

@@ -62,6 +62,9 @@ def test_kitti_calibrated_registers_all_and_is_accurate(kitti_runs, method):
     assert report["n_images"] == report["n_registered"] == len(cams) == 10
     for key in ("features", "matching", "cover", "averaging", "recovery", "bundle_adjustment", "total"):
         assert report["timings_s"][key] >= 0
+    pairs = report["pairs"]  # sequential pairing, overlap 10: every one of the 45 pairs of 10 frames is tried
+    assert pairs["tried"] == 45 and pairs["tried"] == pairs["verified"] + pairs["not_verified"]
+    assert pairs["used"] == pairs["verified"] - pairs["no_baseline"] == report["n_pairs"]
     Rg, Cg = kitti_truth([c["name"] for c in cams])
     R = np.array([c["R"] for c in cams])
     after = pose_errors(R, np.array([c["center"] for c in cams]), np.ones(10, bool), Rg, Cg)

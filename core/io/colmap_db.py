@@ -436,7 +436,7 @@ def read_database(path: str | Path, K: np.ndarray | None = None, calibrated: boo
         putative=pick(putative),
         colors=colors,
         info={"source": "colmap_db", "path": str(path), "verified_by": "database" if not todo else
-              ("linea" if not tvgs else "database+linea"), "image_ids": ids.tolist()},
+              ("linea" if not tvgs else "database+linea"), "image_ids": ids.tolist(), "n_pairs_tried": len(candidates)},
     )
 
 
