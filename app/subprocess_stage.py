@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import threading
 import time
 import traceback
 
@@ -37,8 +38,8 @@ class _PipeLogHandler(logging.Handler):
             pass
 
 
-def _child_refine(conn, models, options):
-    """Child side: refine, sending ('progress'|'log'|'done'|'error', ...) messages."""
+def _child_refine(conn, inbox):
+    """Child side: receive (models, options), refine, send ('progress'|'log'|'done'|'error', ...) messages."""
     import os
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -52,6 +53,8 @@ def _child_refine(conn, models, options):
 
         signal.signal(signal.SIGTERM, signal.SIG_DFL)  # ...which would print a stack trace when Cancel stops us
         from core.pipeline import refine
+
+        models, options = inbox.recv()
 
         def progress(stage, fraction, message=""):
             conn.send(("progress", stage, float(fraction), message))
@@ -76,10 +79,12 @@ def refine_in_subprocess(models, options, progress=None, cancel=None, poll_s: fl
     """
     ctx = multiprocessing.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child_refine, args=(child, models, options), daemon=True,
-                       name="linea-bundle-adjustment")
-    proc.start()
+    inbox, outbox = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child_refine, args=(child, inbox), daemon=True, name="linea-bundle-adjustment")
+    proc.start()  # the models go by a pipe, not as arguments: start() would block until the child had imported numpy
     child.close()
+    inbox.close()
+    threading.Thread(target=_send, args=(outbox, (models, options)), daemon=True, name="linea-ba-input").start()
     t0 = time.perf_counter()
     answered = False
     try:
@@ -116,6 +121,16 @@ def refine_in_subprocess(models, options, progress=None, cancel=None, poll_s: fl
         if answered:
             proc.join(2.0)  # the child only has to exit now
         _stop(proc)
+
+
+def _send(conn, payload) -> None:
+    """Send the child its input; a child stopped before it read it has closed the pipe: nothing to do."""
+    try:
+        conn.send(payload)
+    except (BrokenPipeError, OSError):
+        pass
+    finally:
+        conn.close()
 
 
 def _stop(proc, grace_s: float = 0.3) -> None:

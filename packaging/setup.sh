@@ -5,13 +5,22 @@
 #                               and Linea with its GUI and benchmark extras
 #   packaging/setup.sh --test   the same, plus the test tools, Xvfb and Debian's COLMAP 3.8
 #                               (the export must stay readable by it)
+#   ... --latest                the newest releases that pyproject.toml allows, instead of the
+#                               versions in packaging/constraints.txt that the suite last passed on
 #
 # Safe to run again: it installs only what is missing. Uses sudo for apt when not root.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 test_mode=0
-[ "${1:-}" = "--test" ] && test_mode=1
+constraints=(-c packaging/constraints.txt)
+for arg in "$@"; do
+  case "$arg" in
+    --test) test_mode=1 ;;
+    --latest) constraints=(--upgrade --upgrade-strategy eager) ;;
+    *) echo "setup: unknown option $arg (use --test, --latest)" >&2; exit 2 ;;
+  esac
+done
 
 pkgs=(python3-venv python3-pip libxcb-cursor0 libxcb-icccm4 libxcb-keysyms1 libxcb-image0
       libxcb-render-util0 libxcb-xinerama0 libxcb-randr0 libxcb-shape0 libxcb-xfixes0 libxcb-xinput0
@@ -35,5 +44,5 @@ python="${PYTHON:-python3}"
 [ -x .venv/bin/python ] || "$python" -m venv .venv
 extras="gui,bench"
 [ "$test_mode" = 1 ] && extras="gui,bench,test"
-.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[$extras]"
+.venv/bin/python -m pip install -q --disable-pip-version-check "${constraints[@]}" -e ".[$extras]"
 echo "setup: done (.venv/bin/linea)"
