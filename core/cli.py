@@ -59,6 +59,7 @@ class StageProgress:
 
 def _reconstruct_parser(sub):
     from .graph.cover import CoverOptions
+    from .solver import REFINE_STEPS, SolverOptions
 
     p = sub.add_parser("reconstruct", help="reconstruct an image folder, a COLMAP database or a track file")
     p.add_argument("input", help="image folder, COLMAP database (.db) or track file (.mat)")
@@ -71,6 +72,11 @@ def _reconstruct_parser(sub):
     cal.add_argument("--uncalibrated", action="store_true", help="ignore any intrinsics: projective reconstruction + self-calibration")
     p.add_argument("--pairing", default="sequential", choices=["sequential", "exhaustive"])
     p.add_argument("--overlap", type=int, default=10, help="sequential pairing: match each image with the next N")
+    p.add_argument("--refine", default=SolverOptions.refine, choices=REFINE_STEPS,
+                   help="calibrated: after the paper's chain (none), also use measured pair rotations and "
+                        "re-average them (rotations), then also re-solve the centres from all tracks (tracks)")
+    p.add_argument("--no-virtual-cameras", action="store_true",
+                   help="VC without its virtual cameras, to see what they change")
     p.add_argument("--no-ba", action="store_true", help="skip bundle adjustment")
     p.add_argument("--threads", type=int, default=0, help="worker processes for features and matching (0: all cores)")
     p.add_argument("--seed", type=int, default=0, help="random seed (RANSAC, sampling); the run is deterministic for a seed")
@@ -95,7 +101,9 @@ def _options_from_args(a):
     frontend = FrontendOptions(pairing=a.pairing, overlap=a.overlap, threads=threads)
     cover = CoverOptions(angle_cos_threshold=a.angle_threshold, epipole_threshold=a.epipole_threshold)
     return PipelineOptions(method=a.method, calibration=a.calibration, focal=a.focal, uncalibrated=a.uncalibrated,
-                           frontend=frontend, solver=SolverOptions(cover=cover, seed=a.seed),
+                           frontend=frontend,
+                           solver=SolverOptions(cover=cover, seed=a.seed, refine=a.refine,
+                                                virtual_cameras=not a.no_virtual_cameras),
                            bundle_adjustment=not a.no_ba, seed=a.seed)
 
 

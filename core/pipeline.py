@@ -98,11 +98,14 @@ class Result:
             "models": [{"n_registered": m.n_registered, "n_points": int(len(m.points)),
                         "mean_reprojection_error_px": m.mean_reprojection_error(),
                         "projective_ba_error_px": m.info.get("projective_ba", {}).get("mean_error_px"),
+                        "cameras_from": m.info.get("cameras_from"),
                         **_focal_info(m)}
                        for m in self.models],
             "unregistered": [g.names[i] for i in np.flatnonzero(~_registered(self.models, g.n_images))],
             "n_pairs": int(len(g.pairs)), "pairs": _pair_counts(g), "n_tracks": int(self.inputs.tracks.n_tracks),
             "bundle_adjustment": self.options.bundle_adjustment, "seed": self.options.seed,
+            "refine": self.options.solver.refine if self.calibrated else None,
+            "virtual_cameras_enabled": self.options.solver.virtual_cameras,
             "notes": self.notes,
         }
         tri = dict(self.cover.summary(), virtual_cameras=0 if v is None else int(v.n))
@@ -311,7 +314,7 @@ def make_cover(graph: ViewGraph, options: PipelineOptions, progress=None) -> tup
 def run_averaging(inputs: Inputs, cover: TripletCover, options: PipelineOptions, progress=None, cancel=None) -> Averaged:
     graph = inputs.graph
     virtual = None
-    if cover.method == "vc":
+    if cover.method == "vc" and options.solver.virtual_cameras:
         virtual = add_virtual_cameras(graph, inputs.tracks, cover, calibrated_path(graph, "vc"), options.solver)
     return average_tensors(graph, cover, virtual, options.solver, progress=_stage_progress(progress, "averaging"),
                            cancel=cancel)

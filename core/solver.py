@@ -35,6 +35,12 @@ from .recovery.triplets import recover_euclidean, recover_projective
 log = logging.getLogger(__name__)
 
 METHODS = ("auto", "vc", "r4", "gpsfm", "gesfm")
+# Calibrated refinement after the paper's chain (averaged tensors -> cameras per triplet -> stitching),
+# each step adding to the one before: none is the paper's chain alone; rotations also uses each pair's
+# measured rotation in the triplets and re-averages rotations over every verified pair
+# (recovery/rotations.py); tracks also re-solves the centres from all tracks (recovery/positions.py),
+# kept when they reproject better and keep the triplets' shapes.
+REFINE_STEPS = ("none", "rotations", "tracks")
 
 
 @dataclass(frozen=True)
@@ -45,9 +51,8 @@ class SolverOptions:
     max_pair_matches: int = 200  # 2-view inliers per pair used for cheirality
     max_triplet_matches: int = 300  # 3-view matches per triplet for the collinear parameter
     average_collinear_triplets: bool = True  # VC: also average the real collinear triplets
-    # calibrated: rotations re-averaged over every verified pair (recovery/rotations.py), then centres
-    # re-solved from all tracks (recovery/positions.py); kept when the tracks reproject better
-    refine_poses: bool = True
+    virtual_cameras: bool = True  # VC: off only to measure what they add (`linea benchmark ablation`)
+    refine: str = "tracks"  # one of REFINE_STEPS (calibrated input)
     seed: int = 0
 
 
@@ -237,7 +242,9 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
     if avg.calibrated:
         owner_p, xi, xj = _pair_corr(graph, N, options)  # real pairs come first in Y
         measured_R = None
-        if options.refine_poses:
+        if options.refine not in REFINE_STEPS:
+            raise ValueError(f"unknown refinement {options.refine!r}: one of {', '.join(REFINE_STEPS)}")
+        if options.refine != "none":
             pair_rotations, measured_R = _measured_rotations(graph, owner_p, xi, xj, options.cover.min_inliers)
             if avg.rank4:
                 # R4's blocks are forced to collinear geometry, and with their own rotations a triplet
@@ -277,7 +284,7 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
         if real.sum() < min_cameras:
             continue
         phase(0.8 + 0.2 * k / len(parts), f"triangulating the points of model {len(models) + 1}")
-        shapes = (tc.triplets[part.triplets], tc.C[part.triplets]) if pair_rotations is not None else None
+        shapes = (tc.triplets[part.triplets], tc.C[part.triplets]) if avg.calibrated and options.refine == "tracks" else None
         models.append(_model_from_part(graph, tracks, avg, part, real, shapes))
     return models
 
@@ -306,10 +313,11 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
         P[ids] = np.linalg.inv(avg.N[ids]) @ part.P[real]
     t = tracks.restrict_images(registered, min_length=2)
     t, X = _triangulated(P, t, registered, avg.N)
+    source = "stitched"  # which step gave the kept cameras: the stitched triplets, or a re-solve of their centres
     if triplet_shapes is not None and len(ids) >= 3 and t.n_tracks:
         # from the stitched centres, and from BATA rounds (for a stitched model far off): of those that
         # keep the triplets' shapes, the one whose tracks reproject best wins, the stitched model included
-        candidates = [(_fit(P, t, X), C[ids], P, t, X)]
+        candidates = [(_fit(P, t, X), C[ids], P, t, X, "stitched")]
         all_tracks = tracks.restrict_images(registered, min_length=2)
         for from_bearings in (False, True):
             C_new = _centres_from_tracks(K, R, C, ids, t, X, from_bearings)
@@ -318,9 +326,11 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
             P_new = P.copy()
             P_new[ids] = projection_from_pose(K[ids], R[ids], C_new)
             t_new, X_new = _triangulated(P_new, all_tracks, registered, avg.N)
-            candidates.append((_fit(P_new, t_new, X_new), C_new, P_new, t_new, X_new))
-        _, C[ids], P, t, X = min(candidates, key=lambda c: c[0])
-    info = {"triplets_stitched": int(len(part.triplets)), "tree_depth": int(part.depth.max()) if len(part.depth) else 0}
+            candidates.append((_fit(P_new, t_new, X_new), C_new, P_new, t_new, X_new,
+                               "bata rounds" if from_bearings else "tracks"))
+        _, C[ids], P, t, X, source = min(candidates, key=lambda c: c[0])
+    info = {"triplets_stitched": int(len(part.triplets)), "tree_depth": int(part.depth.max()) if len(part.depth) else 0,
+            "cameras_from": source}
     if avg.virtual is not None:
         virt = part.cameras[~real]
         if avg.calibrated:

@@ -66,3 +66,16 @@ def test_scale_images_and_tracks(tmp_path):
     assert image_row["registered_fraction"] == 1.0 and image_row["features_s"] > 0 and image_row["peak_mb"] > 50
     assert set(r["growth_exponents"]) <= {"cover", "averaging", "recovery", "bundle_adjustment"}
     assert "growth exponent" in out
+
+
+def test_ablation_runs_every_configuration(tmp_path):
+    out = bench("ablation", "--scenes", "line", "--seeds", 0, "--cameras", 8, "--no-ba", "--out", tmp_path)
+    r = json.loads((tmp_path / "results.json").read_text())
+    cal = [row["configuration"] for row in r["calibrated"]]
+    assert len(cal) == 12 and "VC, no virtual cameras, refine none" in cal and "GESFM, refine tracks" in cal
+    assert [row["configuration"] for row in r["uncalibrated"]] == ["R4", "VC", "VC, no virtual cameras", "GPSFM"]
+    vc = {row["configuration"]: row for row in r["calibrated"]}
+    assert vc["VC, refine none"]["runs"] == 1 and vc["VC, refine none"]["cameras_from"] == "stitched"
+    assert "position_error" not in vc["VC, refine tracks"]  # --no-ba: no after-BA figures
+    assert (tmp_path / "ablation.png").stat().st_size > 1000
+    assert "| line (synthetic) | VC, refine tracks |" in out

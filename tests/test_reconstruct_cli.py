@@ -65,6 +65,7 @@ def test_kitti_calibrated_registers_all_and_is_accurate(kitti_runs, method):
     pairs = report["pairs"]  # sequential pairing, overlap 10: every one of the 45 pairs of 10 frames is tried
     assert pairs["tried"] == 45 and pairs["tried"] == pairs["verified"] + pairs["not_verified"]
     assert pairs["used"] == pairs["verified"] - pairs["no_baseline"] == report["n_pairs"]
+    assert report["refine"] == "tracks" and report["models"][0]["cameras_from"] in ("stitched", "tracks", "bata rounds")
     Rg, Cg = kitti_truth([c["name"] for c in cams])
     R = np.array([c["R"] for c in cams])
     after = pose_errors(R, np.array([c["center"] for c in cams]), np.ones(10, bool), Rg, Cg)
@@ -89,6 +90,18 @@ def test_second_run_reuses_the_cached_features(kitti_runs):
     vc = json.loads((kitti_runs["vc"] / "report.json").read_text())
     assert r4["timings_s"]["features"] + r4["timings_s"]["matching"] < 0.25 * (vc["timings_s"]["features"] + vc["timings_s"]["matching"])
     assert (kitti_runs["r4"] / "database.db").exists()
+
+
+@pytest.mark.slow
+def test_the_papers_chain_alone_without_virtual_cameras(kitti_runs, tmp_path):
+    out = tmp_path / "chain"
+    shutil.copytree(kitti_runs["vc"], out)  # its feature cache
+    assert run("reconstruct", kitti_frames(tmp_path), "--out", out, "--method", "vc", "--refine", "none",
+               "--no-virtual-cameras", "--calibration", data_path(KITTI, "calib.txt"), "-q", "--overwrite") == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["refine"] == "none" and report["virtual_cameras_enabled"] is False
+    assert report["triplets"]["virtual_cameras"] == 0 and report["n_registered"] == 10
+    assert report["models"][0]["cameras_from"] == "stitched"  # nothing re-solved the stitched cameras
 
 
 # ---------------------------------------------------------------------------

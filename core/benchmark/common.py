@@ -54,8 +54,11 @@ def write_json(path: Path, data) -> None:
     Path(path).write_text(json.dumps(plain(data), indent=2) + "\n")
 
 
-def linea_on_graph(inputs, options, truth=None) -> dict:
-    """Run Linea's stages after the input stage; errors before and after BA when truth is given."""
+def linea_on_graph(inputs, options, truth=None, refine: bool = True) -> dict:
+    """Run Linea's stages after the input stage; errors before and after BA when truth is given.
+
+    Without `refine` the run stops before BA (and before the metric upgrade of uncalibrated input).
+    """
     from .. import pipeline
 
     t0 = time.perf_counter()
@@ -64,7 +67,7 @@ def linea_on_graph(inputs, options, truth=None) -> dict:
         avg = pipeline.run_averaging(inputs, cover, options)
         before = pipeline.run_recovery(inputs, avg, options)
         t_solve = time.perf_counter() - t0
-        after, _ = pipeline.refine(before, options)
+        after = pipeline.refine(before, options)[0] if refine else before
     except Exception as e:  # the method cannot reconstruct this input: a failed row
         return {"error": f"{type(e).__name__}: {e}", "seconds": time.perf_counter() - t0, "registered_fraction": 0.0}
     seconds = time.perf_counter() - t0
@@ -73,7 +76,8 @@ def linea_on_graph(inputs, options, truth=None) -> dict:
     row = {"method_used": method, "seconds": seconds, "seconds_before_ba": t_solve,
            "registered_fraction": m1.n_registered / n, "n_models": len(after),
            "reprojection_px": m1.mean_reprojection_error(), "reprojection_px_before_ba": m0.mean_reprojection_error(),
-           "triplets": int(cover.kept.sum()), "virtual_cameras": 0 if avg.virtual is None else int(avg.virtual.n)}
+           "triplets": int(cover.kept.sum()), "virtual_cameras": 0 if avg.virtual is None else int(avg.virtual.n),
+           "cameras_from": m0.info.get("cameras_from")}
     if m1.K is not None and m1.metric:
         row["focal_px"] = float(np.median(m1.K[m1.registered, 0, 0]))
     if truth is not None and m1.metric:
@@ -102,7 +106,8 @@ def peer_row(result, truth=None) -> dict:
     return row
 
 
-def plot(path: Path, series: dict, xlabel: str, ylabel: str, title: str, loglog: bool = False) -> bool:
+def plot(path: Path, series: dict, xlabel: str, ylabel: str, title: str, loglog: bool = False,
+         logy: bool = False) -> bool:
     """A line plot of {label: (x, y)}; False when matplotlib is missing (an optional extra)."""
     try:
         import matplotlib
@@ -116,12 +121,13 @@ def plot(path: Path, series: dict, xlabel: str, ylabel: str, title: str, loglog:
         ax.plot(x, y, "o-", label=label)
     if loglog:
         ax.set_xscale("log")
+    if loglog or logy:
         ax.set_yscale("log")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize="small")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

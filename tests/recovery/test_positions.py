@@ -79,11 +79,13 @@ def test_r4_on_a_long_straight_trajectory_gets_its_centres_from_the_tracks():
     inputs = pipeline.Inputs("synthetic", Path("."), g, build_tracks(g), "ground truth")
     options = pipeline.PipelineOptions(method="r4")
     errors = {}
-    for refine in (False, True):
-        o = replace(options, solver=replace(options.solver, refine_poses=refine))
+    for refine in ("none", "tracks"):
+        o = replace(options, solver=replace(options.solver, refine=refine))
         _, _, cover = pipeline.make_cover(g, o)
         m = pipeline.run_recovery(inputs, pipeline.run_averaging(inputs, cover, o), o)[0]
         assert m.n_registered == 45
         errors[refine] = pose_errors(m.R, m.C, m.registered, s.R, s.C).mean_position
-    assert errors[False] > 1.0  # measured: 3.0 m
-    assert errors[True] < 0.02  # measured: 0.005 m
+        # with the re-solve, its centres (from the stitched ones or from BATA rounds) replace the stitched ones
+        assert (m.info["cameras_from"] == "stitched") == (refine == "none")
+    assert errors["none"] > 1.0  # measured: 3.0 m
+    assert errors["tracks"] < 0.02  # measured: 0.005 m

@@ -1,0 +1,189 @@
+"""`linea benchmark ablation`: what each stage adds, measured on the same inputs through every configuration.
+
+Calibrated configurations: R4, VC, VC without its virtual cameras and GESFM,
+each through the paper's chain alone (`--refine none`: averaged tensors ->
+cameras per triplet -> stitching) and with the refinement steps added one at
+a time (`rotations`: measured pair rotations and rotation averaging;
+`tracks`: also the centre re-solve from all tracks, the default).
+Uncalibrated configurations: R4, VC, VC without virtual cameras and GPSFM
+(there is no track re-solve without a calibration).
+
+Inputs: the synthetic line / kitti / mixed scenes over several seeds
+(calibrated and uncalibrated), real KITTI sub-sequences (calibrated; SIFT
+matches computed once per sub-sequence) and track files (uncalibrated). Each
+configuration reports errors before and after BA, its time, and which step
+gave the cameras that were kept. Medians over seeds, with their spread.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ..evaluate import mean_of_means
+from ..frontend.run import FrontendOptions
+from ..graph.tracks import build_tracks
+from ..io.images import natural_key
+from ..pipeline import Inputs, PipelineOptions, load_input
+from ..solver import REFINE_STEPS
+from .common import linea_on_graph, markdown_table, median, plot, write_json
+from .kitti import PAPER_06, subsequences
+from .synthetic import prepare
+
+SCENES = ("line", "kitti", "mixed")
+METHODS = {"R4": ("r4", True), "VC": ("vc", True), "VC, no virtual cameras": ("vc", False)}
+CALIBRATED = {**METHODS, "GESFM": ("gesfm", True)}
+UNCALIBRATED = {**METHODS, "GPSFM": ("gpsfm", True)}
+METRICS = ("position_error_before_ba", "position_error", "reprojection_px_before_ba", "reprojection_px",
+           "registered_fraction", "seconds", "seconds_before_ba")
+
+
+def configurations(calibrated: bool) -> list[tuple[str, PipelineOptions]]:
+    """(label, options) of every configuration for calibrated or uncalibrated input."""
+    out = []
+    for label, (method, virtual) in (CALIBRATED if calibrated else UNCALIBRATED).items():
+        for step in REFINE_STEPS if calibrated else ("none",):
+            options = PipelineOptions(method=method, uncalibrated=not calibrated)
+            options = replace(options, solver=replace(options.solver, virtual_cameras=virtual, refine=step))
+            out.append((f"{label}, refine {step}" if calibrated else label, options))
+    return out
+
+
+def add_parser(sub):
+    p = sub.add_parser("ablation", help="every configuration (R4, VC with and without virtual cameras, GESFM/GPSFM, "
+                                        "refinement steps) on the same inputs")
+    p.add_argument("--scenes", nargs="*", default=list(SCENES), choices=list(SCENES), help="synthetic scenes (empty: none)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--cameras", type=int, default=20)
+    p.add_argument("--kitti", help="a KITTI snippet folder (calib.txt, poses.txt, image_l/)")
+    p.add_argument("--sizes", type=int, nargs="+", default=[5, 10, 20], help="KITTI sub-sequence sizes")
+    p.add_argument("--max-subsequences", type=int, default=0, help="KITTI: at most this many per size (0: all)")
+    p.add_argument("--tracks", nargs="*", default=[], help="track files (.mat) or folders of them")
+    p.add_argument("--no-ba", action="store_true", help="errors before BA only: no BA, no metric upgrade (much faster)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--out", default="benchmark-ablation")
+    p.set_defaults(func=main)
+
+
+def _synthetic(scene: str, n: int, seed: int, calibrated: bool) -> tuple[Inputs, tuple | None]:
+    s, graph = prepare(dict(layout=scene, n_cameras=n, n_points=100 * n), 0.5, 0.1, seed)
+    if not calibrated:
+        graph.K, graph.E = None, None
+    return Inputs("synthetic", Path("."), graph, build_tracks(graph), "ground truth" if calibrated else "none"), (s.R, s.C)
+
+
+def _run_all(inputs, truth, calibrated: bool, ba: bool) -> dict[str, dict]:
+    rows = {}
+    for label, options in configurations(calibrated):
+        row = linea_on_graph(inputs, options, truth, refine=ba)
+        if not ba:  # nothing ran after BA's place: no after-BA columns
+            for k in ("position_error", "rotation_error_deg", "reprojection_px", "focal_px"):
+                row.pop(k, None)
+        rows[label] = row
+    return rows
+
+
+def _summarise(name: str, runs: list[dict[str, dict]], paper: dict | None = None) -> list[dict]:
+    """One row per configuration: medians (and spread of the before-BA error) over the runs of one input."""
+    rows = []
+    for label in runs[0]:
+        rs = [r[label] for r in runs]
+        row = {"input": name, "configuration": label, "runs": len(rs),
+               "failed": sum("error" in r or r.get("registered_fraction", 0) == 0 for r in rs)}
+        for k in METRICS:
+            vals = [r.get(k, np.nan) for r in rs]
+            if np.isfinite(vals).any():
+                row[k] = mean_of_means(vals)["mean"] if paper is not None else median(vals)
+        before = [r["position_error_before_ba"] for r in rs if np.isfinite(r.get("position_error_before_ba", np.nan))]
+        if len(before) > 1:
+            row["before_ba_spread"] = float(np.max(before) - np.min(before))
+        sources = [r.get("cameras_from") for r in rs if r.get("cameras_from")]
+        if sources:
+            row["cameras_from"] = max(set(sources), key=sources.count)
+        if paper is not None and label == "VC, refine none":  # the paper's numbers are its chain's, nothing else's
+            row["paper_before_ba"] = paper.get("vc")
+        elif paper is not None and label == "R4, refine none":
+            row["paper_before_ba"] = paper.get("r4")
+        rows.append(row)
+    return rows
+
+
+COLUMNS_CAL = [("input", "input", 0), ("configuration", "configuration", 0), ("registered_fraction", "registered", 2),
+               ("position_error_before_ba", "pos. before BA (m)", 4), ("before_ba_spread", "spread", 4),
+               ("paper_before_ba", "paper (before BA)", 2), ("position_error", "pos. after BA (m)", 4),
+               ("cameras_from", "cameras from", 0), ("seconds_before_ba", "time before BA (s)", 2),
+               ("seconds", "time (s)", 2), ("failed", "failed", 0)]
+COLUMNS_UNCAL = [("input", "input", 0), ("configuration", "configuration", 0), ("registered_fraction", "registered", 2),
+                 ("reprojection_px_before_ba", "reproj. before BA (px)", 3), ("reprojection_px", "reproj. after BA (px)", 3),
+                 ("seconds_before_ba", "time before BA (s)", 2), ("seconds", "time (s)", 2), ("failed", "failed", 0)]
+
+
+def main(a) -> int:
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ba = not a.no_ba
+    results = {"bundle_adjustment": ba, "seeds": a.seeds, "calibrated": [], "uncalibrated": []}
+
+    def report(kind, rows, title):
+        results[kind].extend(rows)
+        print(f"\n### {title}\n")
+        print(markdown_table(rows, COLUMNS_CAL if kind == "calibrated" else COLUMNS_UNCAL), flush=True)
+        write_json(out / "results.json", results)  # after every input: a long run cut short keeps what it measured
+
+    for calibrated in (True, False):
+        kind = "calibrated" if calibrated else "uncalibrated"
+        for scene in a.scenes:
+            runs = [_run_all(*_synthetic(scene, a.cameras, seed, calibrated), calibrated, ba) for seed in a.seeds]
+            report(kind, _summarise(f"{scene} (synthetic)", runs),
+                   f"{scene}, {a.cameras} cameras, 0.5 px, 10 % outlier matches, {kind}, seeds {a.seeds}")
+    if a.kitti:
+        _kitti(a, report, ba)
+    files = []
+    for p in map(Path, a.tracks):
+        files += sorted(p.glob("*.mat")) if p.is_dir() else [p]
+    for f in files:
+        inputs = load_input(f, PipelineOptions())
+        report("uncalibrated", _summarise(f.stem, [_run_all(inputs, None, False, ba)]), f"{f.stem} (track file)")
+    _plot(out, results["calibrated"])
+    print(f"\nresults: {out / 'results.json'}")
+    return 0
+
+
+def _kitti(a, report, ba: bool) -> None:
+    root = Path(a.kitti)
+    frames = sorted((root / "image_l").iterdir(), key=lambda p: natural_key(p.name))
+    poses = np.loadtxt(root / "poses.txt").reshape(-1, 3, 4)
+    base = PipelineOptions(calibration=str(root / "calib.txt"), frontend=FrontendOptions(threads=a.threads))
+    for size in a.sizes:
+        subs = subsequences(len(frames), size)[: a.max_subsequences or None]
+        runs = []
+        for sub in subs:
+            with tempfile.TemporaryDirectory() as tmp:
+                folder = Path(tmp) / "images"
+                folder.mkdir()
+                for i in sub:
+                    (folder / frames[i].name).symlink_to(frames[i].resolve())
+                inputs = load_input(folder, base, cache=Path(tmp) / "database.db")
+                idx = [int(Path(nm).stem) for nm in inputs.graph.names]
+                truth = (np.swapaxes(poses[idx, :, :3], 1, 2), poses[idx, :, 3])
+                runs.append(_run_all(inputs, truth, True, ba))
+        paper = {m: PAPER_06["calibrated"][m].get(size) for m in ("vc", "r4")}
+        report("calibrated", _summarise(f"KITTI {root.name}, {size} frames", runs, paper),
+               f"KITTI {root.name}, {size}-frame sub-sequences ({len(subs)}), calibrated; mean of per-sub-sequence means")
+
+
+def _plot(out: Path, rows: list[dict]) -> None:
+    """Before-BA position error against the refinement steps, one line per method and input."""
+    series = {}
+    for name in dict.fromkeys(r["input"] for r in rows):
+        for label in CALIBRATED:
+            ys = [next((r.get("position_error_before_ba", np.nan) for r in rows
+                        if r["input"] == name and r["configuration"] == f"{label}, refine {s}"), np.nan)
+                  for s in REFINE_STEPS]
+            series[f"{name}: {label}"] = (list(range(len(REFINE_STEPS))), ys)
+    if series:
+        plot(out / "ablation.png", series, "refinement: " + " -> ".join(REFINE_STEPS), "position error before BA (m)",
+             "What each stage adds (calibrated)", logy=True)
