@@ -497,6 +497,24 @@ def _upgrade_from(frame: _Frame, P, p, f, reg_idx, Xh, obs):
     return H, K, R, C, Xm, frac, ok
 
 
+COST_TIE = 1e-3  # relative: starts whose costs differ by less are equally supported by the data
+
+
+def _least_cost(candidates: list[tuple]) -> tuple:
+    """The (cost, frac, p, f) of least cost; among starts tied within COST_TIE, the one of median focal.
+
+    Near a critical motion the cost is flat along the focal length: on 10
+    KITTI frames turning 0.5 degrees, 18 starts ended within 1e-3 of one
+    another with focals spread over four orders of magnitude, and which was
+    least hung on the last digits (the metric result turned 0.3 degrees on
+    one BLAS and 1.8 on another). The cost cannot choose there; the median
+    of the tied starts does not move with the rounding.
+    """
+    best = min(c[0] for c in candidates)
+    tied = sorted((c for c in candidates if c[0] <= best + COST_TIE * abs(best)), key=lambda c: c[3])
+    return tied[(len(tied) - 1) // 2]
+
+
 def metric_upgrade(P: np.ndarray, sizes: np.ndarray, X: np.ndarray | None = None, tracks: Tracks | None = None,
                    options: SelfCalibOptions = SelfCalibOptions(), progress=None, cancel=None) -> MetricUpgrade:
     """Upgrade projective cameras P (n, 3, 4, pixels, NaN = unregistered) to metric.
@@ -554,7 +572,7 @@ def metric_upgrade(P: np.ndarray, sizes: np.ndarray, X: np.ndarray | None = None
         raise ReconstructionError("self-calibration failed: no start converged")
     best_frac = max(c[1] for c in candidates)
     admissible = [c for c in candidates if c[1] >= best_frac - 0.02]
-    cost, frac, p, f = min(admissible, key=lambda c: c[0])
+    cost, frac, p, f = _least_cost(admissible)
     if progress is not None:
         progress(0.3, f"self-calibration: focal {f * sizes[reg_idx].max(axis=1).mean():.1f} px, cost {cost:.3g}")
     H, K, R, C, Xm, frac, ok = _upgrade_from(frame, P, p, f, reg_idx, Xh, obs) if obs is not None else \
