@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import skew, unit_frobenius
+from ..recovery.projective import fundamental_product, realising_cameras, skew_equations
 
 
 @dataclass
@@ -260,23 +261,14 @@ def triplet_realisability(M: np.ndarray) -> np.ndarray:
     the sound ones' 0.002; this one starts at 0.08, above their 0.010).
     M (m, 9, 9) holds blocks of comparable scale (unit Frobenius).
     """
-    m = len(M)
-    iu, ju = np.triu_indices(4)
     E4 = np.eye(4)
-    scores = np.zeros(m)
+    scores = np.zeros(len(M))
     for order in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
         idx = np.concatenate([np.arange(3 * k, 3 * k + 3) for k in order])
         Mp = M[:, idx][:, :, idx]
-        Fab, Fcb, Fca = Mp[:, 0:3, 3:6], np.swapaxes(Mp[:, 3:6, 6:9], 1, 2), np.swapaxes(Mp[:, 0:3, 6:9], 1, 2)
-        ea = np.linalg.svd(Fab)[0][..., :, 2]
-        ec = np.linalg.svd(Fcb)[0][..., :, 2]
-        Pa = np.concatenate([skew(ea) @ Fab, ea[..., None]], axis=-1)
-        Mc = np.concatenate([skew(ec) @ Fcb, np.zeros((m, 3, 1))], axis=-1)
-        B = Fca @ Pa  # P_c^T F_ca P_a = Mc^T B + a (B^T e_c)^T
-        C = np.swapaxes(Mc, 1, 2) @ B
-        g = np.einsum("mri,mr->mi", B, ec)
-        A = E4[None, iu, :] * g[:, ju, None] + E4[None, ju, :] * g[:, iu, None]  # (m, 10, 4): sym part, linear in a
-        rhs = -(C[:, iu, ju] + C[:, ju, iu])
+        Pa, Mc, ec = realising_cameras(Mp[:, 0:3, 3:6], np.swapaxes(Mp[:, 3:6, 6:9], 1, 2))
+        C, g = fundamental_product(Pa, Mc, ec, np.swapaxes(Mp[:, 0:3, 6:9], 1, 2))  # P_c^T F_ca P_a = C + a g^T
+        A, rhs = skew_equations(C, g)
         AtA = np.swapaxes(A, 1, 2) @ A
         AtA += 1e-12 * np.maximum(np.trace(AtA, axis1=1, axis2=2), 1e-300)[:, None, None] * E4
         a = np.linalg.solve(AtA, np.einsum("mri,mr->mi", A, rhs)[..., None])[..., 0]

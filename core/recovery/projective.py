@@ -87,6 +87,19 @@ def null_left(F: np.ndarray) -> np.ndarray:
     return u[..., :, 2]
 
 
+def realising_cameras(Fab: np.ndarray, Fcb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cameras that realise F_ab and F_cb with P_b = [I | 0] (Hartley and Zisserman, result 9.14).
+
+    Returns P_a = [[e_a]x F_ab | e_a] (m, 3, 4), and M_c (m, 3, 4), e_c (m, 3)
+    of P_c = M_c + e_c a^T, which realises F_cb for every a.
+    """
+    ea = null_left(Fab)
+    ec = null_left(Fcb)
+    Pa = np.concatenate([skew(ea) @ Fab, ea[..., None]], axis=-1)
+    Mc = np.concatenate([skew(ec) @ Fcb, np.zeros((len(Fcb), 3, 1))], axis=-1)
+    return Pa, Mc, ec
+
+
 def cameras_collinear_canonical(M: np.ndarray, owner: np.ndarray, xa: np.ndarray, xb: np.ndarray
                                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The a-independent part of the collinear triplet cameras.
@@ -98,23 +111,19 @@ def cameras_collinear_canonical(M: np.ndarray, owner: np.ndarray, xa: np.ndarray
     """
     m = len(M)
     Fab = M[:, 0:3, 3:6]
-    Fcb = np.swapaxes(M[:, 3:6, 6:9], 1, 2)
-    ea = null_left(Fab)
-    ec = null_left(Fcb)
-    Pa = np.concatenate([skew(ea) @ Fab, ea[..., None]], axis=-1)
+    Pa, Mc, ec = realising_cameras(Fab, np.swapaxes(M[:, 3:6, 6:9], 1, 2))
     Pb = np.concatenate([np.repeat(np.eye(3)[None], m, 0), np.zeros((m, 3, 1))], axis=-1)
-    Mc = np.concatenate([skew(ec) @ Fcb, np.zeros((m, 3, 1))], axis=-1)
     # In this (Hartley-Zisserman) frame the centre (p, 0) of P_a lies on the plane at infinity,
     # p the right null vector of F_ab. Moving that plane to s p^T X + w = 0 makes all three
     # cameras finite, keeps P_b = [I | 0] and P_c of the form M_c + e_c a^T.
     _, _, vt = np.linalg.svd(Fab)
-    p = vt[:, 2, :] * _front_side(Pa, p=vt[:, 2, :], owner=owner, xa=xa, xb=xb)[:, None]
+    p = vt[:, 2, :] * _front_side(Pa, Pb, p=vt[:, 2, :], owner=owner, xa=xa, xb=xb)[:, None]
     Hinv = np.repeat(np.eye(4)[None], m, 0)
     Hinv[:, 3, :3] = -p
     return Pa @ Hinv, Pb, Mc @ Hinv, ec
 
 
-def _front_side(Pa: np.ndarray, p: np.ndarray, owner: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+def _front_side(Pa: np.ndarray, Pb: np.ndarray, p: np.ndarray, owner: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
     """The sign s (m,) of the plane s p^T X + w = 0 that keeps the matches in front of both cameras.
 
     The two signs give two different frames, and the virtual cameras built
@@ -133,7 +142,7 @@ def _front_side(Pa: np.ndarray, p: np.ndarray, owner: np.ndarray, xa: np.ndarray
     s = np.ones(m)
     if len(owner) == 0:
         return s
-    X = triangulate_two(Pa[owner], np.broadcast_to(np.c_[np.eye(3), np.zeros(3)], (len(owner), 3, 4)), xa, xb)
+    X = triangulate_two(Pa[owner], Pb[owner], xa, xb)
     wa = np.einsum("kj,kj->k", Pa[owner, 2], X)
     wb = X[:, 2]
     A_plus = Pa[:, :, :3] - Pa[:, :, 3:] * p[:, None, :]  # the left block of P_a in the frame s = +1
@@ -336,15 +345,24 @@ def tensor_equations(Pa: np.ndarray, Mc: np.ndarray, ec: np.ndarray, Fca: np.nda
     product, so that a residual is relative. For exactly collinear centres A
     is zero: F_ca then says nothing about a, which only 3-view matches fix.
     """
-    B = Fca @ Pa  # (m, 3, 4)
-    C = np.swapaxes(Mc, 1, 2) @ B  # (m, 4, 4)
-    g = np.einsum("mri,mr->mi", B, ec)  # (m, 4): S = C + a g^T
-    iu, ju = np.triu_indices(4)
-    rhs = -(C[:, iu, ju] + C[:, ju, iu])  # (m, 10)
-    E = np.eye(4)
-    A = E[None, iu, :] * g[:, ju, None] + E[None, ju, :] * g[:, iu, None]  # (m, 10, 4)
+    C, g = fundamental_product(Pa, Mc, ec, Fca)
+    A, rhs = skew_equations(C, g)
     size = np.maximum(np.linalg.norm(C, axis=(1, 2)), 1e-300)[:, None]
     return A / size[:, :, None], rhs / size
+
+
+def fundamental_product(Pa: np.ndarray, Mc: np.ndarray, ec: np.ndarray, Fca: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """P_c^T F_ca P_a = C + a g^T for P_c = M_c + e_c a^T: returns C (m, 4, 4) and g (m, 4)."""
+    B = Fca @ Pa  # (m, 3, 4)
+    return np.swapaxes(Mc, 1, 2) @ B, np.einsum("mri,mr->mi", B, ec)
+
+
+def skew_equations(C: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The 10 equations A a = rhs (m, 10, 4), (m, 10) that make C + a g^T skew-symmetric."""
+    iu, ju = np.triu_indices(4)
+    E = np.eye(4)
+    A = E[None, iu, :] * g[:, ju, None] + E[None, ju, :] * g[:, iu, None]
+    return A, -(C[:, iu, ju] + C[:, ju, iu])
 
 
 def lstsq_batched(A: np.ndarray, b: np.ndarray) -> np.ndarray:
