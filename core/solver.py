@@ -55,6 +55,10 @@ class SolverOptions:
     refine: str = "tracks"  # one of REFINE_STEPS (calibrated input)
     seed: int = 0
 
+    def __post_init__(self):
+        if self.refine not in REFINE_STEPS:
+            raise ValueError(f"unknown refinement {self.refine!r}: one of {', '.join(REFINE_STEPS)}")
+
 
 @dataclass
 class Averaged:
@@ -242,8 +246,6 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
     if avg.calibrated:
         owner_p, xi, xj = _pair_corr(graph, N, options)  # real pairs come first in Y
         measured_R = None
-        if options.refine not in REFINE_STEPS:
-            raise ValueError(f"unknown refinement {options.refine!r}: one of {', '.join(REFINE_STEPS)}")
         if options.refine != "none":
             pair_rotations, measured_R = _measured_rotations(graph, owner_p, xi, xj, options.cover.min_inliers)
             if avg.rank4:

@@ -17,7 +17,6 @@ gave the cameras that were kept. Medians over seeds, with their spread.
 
 from __future__ import annotations
 
-import tempfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -26,11 +25,10 @@ import numpy as np
 from ..evaluate import mean_of_means
 from ..frontend.run import FrontendOptions
 from ..graph.tracks import build_tracks
-from ..io.images import natural_key
 from ..pipeline import Inputs, PipelineOptions, load_input
 from ..solver import REFINE_STEPS
 from .common import linea_on_graph, markdown_table, median, plot, write_json
-from .kitti import PAPER_06, subsequences
+from .kitti import PAPER_06, read_snippet, subsequence_input, subsequences
 from .synthetic import prepare
 
 SCENES = ("line", "kitti", "mixed")
@@ -76,14 +74,7 @@ def _synthetic(scene: str, n: int, seed: int, calibrated: bool) -> tuple[Inputs,
 
 
 def _run_all(inputs, truth, calibrated: bool, ba: bool) -> dict[str, dict]:
-    rows = {}
-    for label, options in configurations(calibrated):
-        row = linea_on_graph(inputs, options, truth, refine=ba)
-        if not ba:  # nothing ran after BA's place: no after-BA columns
-            for k in ("position_error", "rotation_error_deg", "reprojection_px", "focal_px"):
-                row.pop(k, None)
-        rows[label] = row
-    return rows
+    return {label: linea_on_graph(inputs, options, truth, refine=ba) for label, options in configurations(calibrated)}
 
 
 def _summarise(name: str, runs: list[dict[str, dict]], paper: dict | None = None) -> list[dict]:
@@ -154,21 +145,13 @@ def main(a) -> int:
 
 def _kitti(a, report, ba: bool) -> None:
     root = Path(a.kitti)
-    frames = sorted((root / "image_l").iterdir(), key=lambda p: natural_key(p.name))
-    poses = np.loadtxt(root / "poses.txt").reshape(-1, 3, 4)
+    frames, poses = read_snippet(root)
     base = PipelineOptions(calibration=str(root / "calib.txt"), frontend=FrontendOptions(threads=a.threads))
     for size in a.sizes:
         subs = subsequences(len(frames), size)[: a.max_subsequences or None]
         runs = []
         for sub in subs:
-            with tempfile.TemporaryDirectory() as tmp:
-                folder = Path(tmp) / "images"
-                folder.mkdir()
-                for i in sub:
-                    (folder / frames[i].name).symlink_to(frames[i].resolve())
-                inputs = load_input(folder, base, cache=Path(tmp) / "database.db")
-                idx = [int(Path(nm).stem) for nm in inputs.graph.names]
-                truth = (np.swapaxes(poses[idx, :, :3], 1, 2), poses[idx, :, 3])
+            with subsequence_input(frames, poses, sub, base) as (inputs, truth, _, _):
                 runs.append(_run_all(inputs, truth, True, ba))
         paper = {m: PAPER_06["calibrated"][m].get(size) for m in ("vc", "r4")}
         report("calibrated", _summarise(f"KITTI {root.name}, {size} frames", runs, paper),

@@ -57,7 +57,8 @@ def write_json(path: Path, data) -> None:
 def linea_on_graph(inputs, options, truth=None, refine: bool = True) -> dict:
     """Run Linea's stages after the input stage; errors before and after BA when truth is given.
 
-    Without `refine` the run stops before BA (and before the metric upgrade of uncalibrated input).
+    Without `refine` the run stops before BA (and before the metric upgrade of uncalibrated input),
+    and the row has no after-BA figures.
     """
     from .. import pipeline
 
@@ -75,16 +76,18 @@ def linea_on_graph(inputs, options, truth=None, refine: bool = True) -> dict:
     m0, m1 = before[0], after[0]
     row = {"method_used": method, "seconds": seconds, "seconds_before_ba": t_solve,
            "registered_fraction": m1.n_registered / n, "n_models": len(after),
-           "reprojection_px": m1.mean_reprojection_error(), "reprojection_px_before_ba": m0.mean_reprojection_error(),
+           "reprojection_px_before_ba": m0.mean_reprojection_error(),
            "triplets": int(cover.kept.sum()), "virtual_cameras": 0 if avg.virtual is None else int(avg.virtual.n),
            "cameras_from": m0.info.get("cameras_from")}
+    if truth is not None and m0.metric:
+        row["position_error_before_ba"] = pose_errors(m0.R, m0.C, m0.registered, *truth).mean_position
+    if not refine:
+        return row
+    row["reprojection_px"] = m1.mean_reprojection_error()
     if m1.K is not None and m1.metric:
         row["focal_px"] = float(np.median(m1.K[m1.registered, 0, 0]))
     if truth is not None and m1.metric:
-        R, C = truth
-        if m0.metric:
-            row["position_error_before_ba"] = pose_errors(m0.R, m0.C, m0.registered, R, C).mean_position
-        e = pose_errors(m1.R, m1.C, m1.registered, R, C)
+        e = pose_errors(m1.R, m1.C, m1.registered, *truth)
         row["position_error"] = e.mean_position
         row["rotation_error_deg"] = e.mean_rotation
     return row

@@ -12,7 +12,7 @@ database. Position errors are in metres after a similarity alignment
 from __future__ import annotations
 
 import tempfile
-from dataclasses import replace
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +34,29 @@ def subsequences(n_frames: int, size: int) -> list[range]:
     return [range(s, s + size) for s in range(0, n_frames - size + 1, size)]
 
 
+def read_snippet(root: Path) -> tuple[list[Path], np.ndarray]:
+    """A snippet folder's frames (image_l/, naturally sorted) and ground-truth poses (n, 3, 4)."""
+    frames = sorted((root / "image_l").iterdir(), key=lambda p: natural_key(p.name))
+    return frames, np.loadtxt(root / "poses.txt").reshape(-1, 3, 4)
+
+
+@contextmanager
+def subsequence_input(frames: list[Path], poses: np.ndarray, sub: range, options: PipelineOptions):
+    """The frames `sub` in a temporary folder, read by Linea: yields (inputs, truth, folder, database).
+
+    truth is (R, C) of the frames read, from the snippet's poses (n, 3, 4).
+    """
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "images"
+        folder.mkdir()
+        for i in sub:
+            (folder / frames[i].name).symlink_to(frames[i].resolve())
+        db = Path(tmp) / "database.db"
+        inputs = load_input(folder, options, cache=db)
+        idx = [int(Path(nm).stem) for nm in inputs.graph.names]
+        yield inputs, (np.swapaxes(poses[idx, :, :3], 1, 2), poses[idx, :, 3]), folder, db
+
+
 def add_parser(sub):
     p = sub.add_parser("kitti", help="KITTI sub-sequences: Linea VC and R4 against GLOMAP and COLMAP incremental")
     p.add_argument("snippet", help="folder with calib.txt, poses.txt and image_l/")
@@ -48,8 +71,7 @@ def add_parser(sub):
 
 def main(a) -> int:
     root = Path(a.snippet)
-    frames = sorted((root / "image_l").iterdir(), key=lambda p: natural_key(p.name))
-    poses = np.loadtxt(root / "poses.txt").reshape(-1, 3, 4)
+    frames, poses = read_snippet(root)
     calibrated = not a.uncalibrated
     mode = "calibrated" if calibrated else "uncalibrated"
     out = Path(a.out)
@@ -65,15 +87,7 @@ def main(a) -> int:
             subs = subs[: a.max_subsequences]
         runs = {k: [] for k in labels}
         for sub in subs:
-            with tempfile.TemporaryDirectory() as tmp:
-                folder = Path(tmp) / "images"
-                folder.mkdir()
-                for i in sub:
-                    (folder / frames[i].name).symlink_to(frames[i].resolve())
-                db = Path(tmp) / "database.db"
-                inputs = load_input(folder, base, cache=db)
-                idx = [int(Path(nm).stem) for nm in inputs.graph.names]
-                truth = (np.swapaxes(poses[idx, :, :3], 1, 2), poses[idx, :, 3])
+            with subsequence_input(frames, poses, sub, base) as (inputs, truth, folder, db):
                 for m in methods:
                     rs = [linea_on_graph(inputs, with_method(base, m), truth) for _ in range(a.repeats)]
                     runs[m].append(_merge(rs))
