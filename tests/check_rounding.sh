@@ -31,7 +31,7 @@ for setting in "${settings[@]}"; do
   echo "== $label"
   t0=$SECONDS
   if env "${env_core[@]}" OPENBLAS_NUM_THREADS="$threads" OMP_NUM_THREADS="$threads" \
-      "$python" -m pytest -q -p no:cacheprovider -n 2 "${tests[@]}" "$@" >"$log" 2>&1; then
+      "$python" -m pytest -q -p no:cacheprovider -n 2 --dist loadgroup "${tests[@]}" "$@" >"$log" 2>&1; then
     echo "   passed ($(tail -1 "$log" | sed 's/=//g' | xargs), $((SECONDS - t0)) s)"
   else
     echo "   FAILED ($((SECONDS - t0)) s):"; grep -E "^(FAILED|ERROR)" "$log" | sed 's/^/   /'
