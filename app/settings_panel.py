@@ -65,6 +65,13 @@ class SettingsPanel(QWidget):
             self.method.setItemData(self.method.count() - 1, tip, Qt.ToolTipRole)
         self.method.setToolTip("Averaging method. " + " ".join(f"{label}: {tip}" for _, label, tip in METHODS[:3]))
 
+        self.virtual = QComboBox()
+        for key, label in (("auto", "Auto"), ("on", "On"), ("off", "Off")):
+            self.virtual.addItem(label, key)
+        self.virtual.setToolTip("VC's virtual cameras (paper section 4.2). Auto: built, except for calibrated runs, "
+                                "whose centres are re-solved from all tracks and came out the same without them. "
+                                "On: always, to see what they change in the triplet inspector.")
+
         # calibration
         self.calibration = QComboBox()
         for key, label, tip in CALIBRATIONS:
@@ -159,7 +166,7 @@ class SettingsPanel(QWidget):
         inner = QWidget()
         lay = QVBoxLayout(inner)
         lay.setContentsMargins(6, 0, 6, 6)
-        lay.addWidget(form("Method", [("Method", self.method)]))
+        lay.addWidget(form("Method", [("Method", self.method), ("Virtual cameras", self.virtual)]))
         self._calib_box = form("Calibration", [("Source", self.calibration), ("File", file_row), ("Focal", self.focal)])
         lay.addWidget(self._calib_box)
         lay.addWidget(form("Matching", [("Pairing", self.pairing), ("Overlap", self.overlap),
@@ -177,7 +184,7 @@ class SettingsPanel(QWidget):
         outer.setContentsMargins(0, 0, 0, 0)
         outer.addWidget(scroll)
 
-        for w in (self.method, self.calibration, self.pairing):
+        for w in (self.method, self.virtual, self.calibration, self.pairing):
             w.currentIndexChanged.connect(self._edited)
         for w in (self.overlap, self.threads, self.min_inliers, self.seed):
             w.valueChanged.connect(self._edited)
@@ -190,7 +197,7 @@ class SettingsPanel(QWidget):
     # ------------------------------------------------------------------
     def widgets(self) -> list[QWidget]:
         """Every input widget (the tests check each has a tooltip)."""
-        return [self.method, self.calibration, self.calib_file, self.calib_browse, self.focal, self.pairing,
+        return [self.method, self.virtual, self.calibration, self.calib_file, self.calib_browse, self.focal, self.pairing,
                 self.overlap, self.threads, self.min_inliers, self.angle, self.epipole, self.max_error, self.ba,
                 self.seed]
 
@@ -213,7 +220,7 @@ class SettingsPanel(QWidget):
         cover = replace(b.solver.cover, angle_cos_threshold=float(self.angle.value()),
                         epipole_threshold=float(self.epipole.value()), max_error=float(self.max_error.value()))
         seed = int(self.seed.value())
-        solver = replace(b.solver, cover=cover, seed=seed)
+        solver = replace(b.solver, cover=cover, seed=seed, virtual_cameras=self.virtual.currentData())
         return replace(b, method=self.method.currentData(), calibration=calibration, focal=focal,
                        uncalibrated=src == "none", frontend=frontend, solver=solver,
                        bundle_adjustment=self.ba.isChecked(), seed=seed)
@@ -224,6 +231,7 @@ class SettingsPanel(QWidget):
         blockers = [w.blockSignals(True) for w in self.widgets()]
         try:
             self.method.setCurrentIndex(max(self.method.findData(o.method), 0))
+            self.virtual.setCurrentIndex(max(self.virtual.findData(o.solver.virtual_cameras), 0))
             if o.uncalibrated:
                 src = "none"
             elif o.calibration:

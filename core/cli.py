@@ -59,7 +59,7 @@ class StageProgress:
 
 def _reconstruct_parser(sub):
     from .graph.cover import CoverOptions
-    from .solver import REFINE_STEPS, SolverOptions
+    from .solver import REFINE_STEPS, VIRTUAL_CAMERAS, SolverOptions
 
     p = sub.add_parser("reconstruct", help="reconstruct an image folder, a COLMAP database or a track file")
     p.add_argument("input", help="image folder, COLMAP database (.db) or track file (.mat)")
@@ -75,8 +75,11 @@ def _reconstruct_parser(sub):
     p.add_argument("--refine", default=SolverOptions.refine, choices=REFINE_STEPS,
                    help="calibrated: after the paper's chain (none), also use measured pair rotations and "
                         "re-average them (rotations), then also re-solve the centres from all tracks (tracks)")
-    p.add_argument("--no-virtual-cameras", action="store_true",
-                   help="VC without its virtual cameras, to see what they change")
+    p.add_argument("--virtual-cameras", default=SolverOptions.virtual_cameras, choices=VIRTUAL_CAMERAS,
+                   help="VC: build the paper's virtual cameras (on), leave them out (off), or auto: on except for "
+                        "calibrated runs with --refine tracks, where they were measured to change nothing")
+    p.add_argument("--no-virtual-cameras", dest="virtual_cameras", action="store_const", const="off",
+                   help="the same as --virtual-cameras off")
     p.add_argument("--no-ba", action="store_true", help="skip bundle adjustment")
     p.add_argument("--threads", type=int, default=0, help="worker processes for features and matching (0: all cores)")
     p.add_argument("--seed", type=int, default=0, help="random seed (RANSAC, sampling); the run is deterministic for a seed")
@@ -103,7 +106,7 @@ def _options_from_args(a):
     return PipelineOptions(method=a.method, calibration=a.calibration, focal=a.focal, uncalibrated=a.uncalibrated,
                            frontend=frontend,
                            solver=SolverOptions(cover=cover, seed=a.seed, refine=a.refine,
-                                                virtual_cameras=not a.no_virtual_cameras),
+                                                virtual_cameras=a.virtual_cameras),
                            bundle_adjustment=not a.no_ba, seed=a.seed)
 
 

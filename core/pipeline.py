@@ -24,7 +24,7 @@ from .graph.cover import TripletCover, build_cover
 from .graph.tracks import Tracks, build_tracks
 from .graph.viewgraph import ViewGraph
 from .model import Model
-from .solver import (Averaged, SolverOptions, add_virtual_cameras, average_tensors, calibrated_path, choose_method,
+from .solver import (Averaged, SolverOptions, add_virtual_cameras, builds_virtual_cameras, average_tensors, calibrated_path, choose_method,
                      recover_models)
 
 log = logging.getLogger(__name__)
@@ -105,7 +105,8 @@ class Result:
             "n_pairs": int(len(g.pairs)), "pairs": _pair_counts(g), "n_tracks": int(self.inputs.tracks.n_tracks),
             "bundle_adjustment": self.options.bundle_adjustment, "seed": self.options.seed,
             "refine": self.options.solver.refine if self.calibrated else None,
-            "virtual_cameras_enabled": self.options.solver.virtual_cameras,
+            "virtual_cameras": self.options.solver.virtual_cameras,
+            "virtual_cameras_enabled": self.method == "vc" and builds_virtual_cameras(self.options.solver, self.calibrated),
             "notes": self.notes,
         }
         tri = dict(self.cover.summary(), virtual_cameras=0 if v is None else int(v.n))
@@ -314,8 +315,9 @@ def make_cover(graph: ViewGraph, options: PipelineOptions, progress=None) -> tup
 def run_averaging(inputs: Inputs, cover: TripletCover, options: PipelineOptions, progress=None, cancel=None) -> Averaged:
     graph = inputs.graph
     virtual = None
-    if cover.method == "vc" and options.solver.virtual_cameras:
-        virtual = add_virtual_cameras(graph, inputs.tracks, cover, calibrated_path(graph, "vc"), options.solver)
+    calibrated = calibrated_path(graph, "vc") if cover.method == "vc" else False
+    if cover.method == "vc" and builds_virtual_cameras(options.solver, calibrated):
+        virtual = add_virtual_cameras(graph, inputs.tracks, cover, calibrated, options.solver)
     return average_tensors(graph, cover, virtual, options.solver, progress=_stage_progress(progress, "averaging"),
                            cancel=cancel)
 

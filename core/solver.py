@@ -41,6 +41,9 @@ METHODS = ("auto", "vc", "r4", "gpsfm", "gesfm")
 # (recovery/rotations.py); tracks also re-solves the centres from all tracks (recovery/positions.py),
 # kept when they reproject better and keep the triplets' shapes.
 REFINE_STEPS = ("none", "rotations", "tracks")
+# VC's virtual cameras: "auto" builds them except where they are measured to change nothing, that is on
+# calibrated input whose centres are re-solved from all tracks (see `builds_virtual_cameras`)
+VIRTUAL_CAMERAS = ("auto", "on", "off")
 
 
 @dataclass(frozen=True)
@@ -51,13 +54,34 @@ class SolverOptions:
     max_pair_matches: int = 200  # 2-view inliers per pair used for cheirality
     max_triplet_matches: int = 300  # 3-view matches per triplet for the collinear parameter
     average_collinear_triplets: bool = True  # VC: also average the real collinear triplets
-    virtual_cameras: bool = True  # VC: off only to measure what they add (`linea benchmark ablation`)
+    virtual_cameras: str = "auto"  # one of VIRTUAL_CAMERAS (VC only)
     refine: str = "tracks"  # one of REFINE_STEPS (calibrated input)
     seed: int = 0
 
     def __post_init__(self):
         if self.refine not in REFINE_STEPS:
             raise ValueError(f"unknown refinement {self.refine!r}: one of {', '.join(REFINE_STEPS)}")
+        if isinstance(self.virtual_cameras, bool):  # projects saved before "auto" existed
+            object.__setattr__(self, "virtual_cameras", "on" if self.virtual_cameras else "off")
+        if self.virtual_cameras not in VIRTUAL_CAMERAS:
+            raise ValueError(f"unknown virtual camera setting {self.virtual_cameras!r}: one of {', '.join(VIRTUAL_CAMERAS)}")
+
+
+def builds_virtual_cameras(options: SolverOptions, calibrated: bool) -> bool:
+    """Whether VC builds its virtual cameras for input that is (or is not) calibrated.
+
+    "auto" leaves them out of calibrated runs that re-solve the centres from
+    all tracks (the default): there a collinear triplet's position along its
+    line already comes from all its 3-view matches, of which a virtual camera
+    holds one, and the re-solve from tracks decides the result. `linea
+    benchmark ablation` measured the same errors with and without them on
+    the synthetic line, KITTI and mixed scenes (3 seeds) and on KITTI 06, in
+    2 to 2.5 times the time. Everywhere else (uncalibrated input, the paper's
+    chain alone) they are built, as the paper does.
+    """
+    if options.virtual_cameras != "auto":
+        return options.virtual_cameras == "on"
+    return not (calibrated and options.refine == "tracks")
 
 
 @dataclass

@@ -102,6 +102,9 @@ def test_the_papers_chain_alone_without_virtual_cameras(kitti_runs, tmp_path):
     assert report["refine"] == "none" and report["virtual_cameras_enabled"] is False
     assert report["triplets"]["virtual_cameras"] == 0 and report["n_registered"] == 10
     assert report["models"][0]["cameras_from"] == "stitched"  # nothing re-solved the stitched cameras
+    default = json.loads((kitti_runs["vc"] / "report.json").read_text())  # calibrated, refine tracks: "auto" skips them
+    assert default["virtual_cameras"] == "auto" and default["virtual_cameras_enabled"] is False
+    assert default["triplets"]["virtual_cameras"] == 0
 
 
 # ---------------------------------------------------------------------------

@@ -32,9 +32,9 @@ from .kitti import PAPER_06, read_snippet, subsequence_input, subsequences
 from .synthetic import prepare
 
 SCENES = ("line", "kitti", "mixed")
-METHODS = {"R4": ("r4", True), "VC": ("vc", True), "VC, no virtual cameras": ("vc", False)}
-CALIBRATED = {**METHODS, "GESFM": ("gesfm", True)}
-UNCALIBRATED = {**METHODS, "GPSFM": ("gpsfm", True)}
+METHODS = {"R4": ("r4", "auto"), "VC": ("vc", "on"), "VC, no virtual cameras": ("vc", "off")}
+CALIBRATED = {**METHODS, "GESFM": ("gesfm", "auto")}
+UNCALIBRATED = {**METHODS, "GPSFM": ("gpsfm", "auto")}
 METRICS = ("position_error_before_ba", "position_error", "reprojection_px_before_ba", "reprojection_px",
            "registered_fraction", "seconds", "seconds_before_ba")
 

@@ -1,7 +1,7 @@
 """Fixtures for the desktop application's tests (pytest-qt, under Xvfb).
 
 One real run is shared by most tests: a 6-frame subset of the bundled KITTI
-sample, method VC (so there are collinear triplets and virtual cameras),
+sample, method VC with virtual cameras on (so there are collinear triplets and virtual cameras),
 run through the real window and its worker threads. While it runs, a
 heartbeat timer on the GUI thread records the longest gap between event
 loop turns per stage, and the window is resized and repainted in every
@@ -64,6 +64,7 @@ def finished(themed_app, sample6):
     assert w.open_path(sample6)
     s = w.settings
     s.method.setCurrentIndex(s.method.findData("vc"))
+    s.virtual.setCurrentIndex(s.virtual.findData("on"))  # calibrated "auto" would leave them out
     assert s.calibration_source() == "file"  # calib.txt found in the folder
     probe = RunProbe(w)
     outcomes = []

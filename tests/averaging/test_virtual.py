@@ -58,3 +58,16 @@ def test_virtual_point_is_off_the_line_of_centres():
     off = np.linalg.norm(np.cross(X - a, d), axis=1)
     along = np.linalg.norm(X - a, axis=1)
     assert np.all(off / along > 0.05)  # at least ~3 degrees off the line, seen from a
+
+
+def test_auto_leaves_virtual_cameras_out_only_where_the_track_re_solve_decides():
+    from core.solver import SolverOptions, builds_virtual_cameras
+
+    assert not builds_virtual_cameras(SolverOptions(), calibrated=True)
+    assert builds_virtual_cameras(SolverOptions(), calibrated=False)
+    assert builds_virtual_cameras(SolverOptions(refine="none"), calibrated=True)  # the paper's chain keeps them
+    assert builds_virtual_cameras(SolverOptions(virtual_cameras="on"), calibrated=True)
+    assert not builds_virtual_cameras(SolverOptions(virtual_cameras="off"), calibrated=False)
+    assert SolverOptions(virtual_cameras=True).virtual_cameras == "on"  # projects saved with the old flag
+    with pytest.raises(ValueError, match="virtual camera setting"):
+        SolverOptions(virtual_cameras="yes")
