@@ -15,6 +15,7 @@ import numpy as np
 
 from core.averaging.nview import PairBlocks
 from core.averaging.virtual import choose_matches
+from core.geometry import skew
 from core.graph.collinearity import triplet_epipoles
 from core.graph.tracks import triplet_correspondences
 
@@ -295,6 +296,70 @@ def triplet_info(result, k: int, sample: int = 150) -> TripletInfo:
         virtual=v, virtual_node=vnode, virtual_centre=vcentre, n_matches=n_matches, match=match,
         match_track=track, match_is_virtual=is_virtual, epipoles=e, others=others, epipolar_lines=lines,
         matches=sample_xs)
+
+
+@dataclass
+class LineScale:
+    """A collinear triplet's baseline ratio r = |C_b C_c| / |C_a C_b|, three ways.
+
+    The position along the line is what a collinear triplet's tensors
+    cannot give (they fix the directions): it comes from 3-view matches,
+    all of them (Linea's recovery) or the one behind a virtual camera. Seen
+    side by side with the model's own value, it shows whether the virtual
+    camera agreed with the matches, and which of them the model follows.
+    """
+
+    from_matches: float  # median over the triplet's 3-view matches
+    spread: float  # half their interquartile range
+    from_match: float  # the match of its virtual camera (or the one VC would choose)
+    in_model: float
+    n_matches: int
+    model_stage: str  # "before BA" or "after BA"
+
+
+def _ratios_along_line(model, a: int, b: int, c: int, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Terms (num, den) of r = num / den for each 3-view match xs (k, 3, 2).
+
+    X from images a and b (DLT) with the model's cameras; c slides along the
+    model's direction from b to c until it sees X at x_c:
+    [x_c]x K R (X - C_b - s u) = 0, linear in s.
+    """
+    Ca, Cb, Cc = model.C[a], model.C[b], model.C[c]
+    base = max(np.linalg.norm(Cb - Ca), 1e-300)
+    u = (Cc - Cb) / max(np.linalg.norm(Cc - Cb), 1e-300)
+    h = lambda x: np.c_[x, np.ones(len(x))]  # noqa: E731
+    rows = np.concatenate([skew(h(xs[:, 0])) @ model.P[a], skew(h(xs[:, 1])) @ model.P[b]], axis=1)
+    X = np.linalg.svd(rows)[2][:, -1]
+    X = X[:, :3] / np.where(np.abs(X[:, 3:]) > 1e-300, X[:, 3:], np.nan)
+    KR = model.K[c] @ model.R[c]
+    p = np.cross(h(xs[:, 2]), (X - Cb) @ KR.T)
+    q = np.cross(h(xs[:, 2]), np.broadcast_to(KR @ u, p.shape))
+    return np.sum(p * q, axis=1) / base, np.sum(q * q, axis=1)
+
+
+def line_scale(result, info: TripletInfo) -> LineScale | None:
+    """LineScale of a collinear triplet in its metric model (before BA if metric, else after); None if not placed."""
+    if not info.collinear or info.match is None:
+        return None
+    a, b, c = info.cameras
+    for stage, models in (("before BA", result.models_before_ba), ("after BA", result.models)):
+        model = next((m for m in models if m.metric and m.C is not None and m.registered[[a, b, c]].all()), None)
+        if model is not None:
+            break
+    else:
+        return None
+    tracks = result.inputs.tracks
+    owner, obs = triplet_correspondences(tracks, np.array([[a, b, c]]), max_per_triplet=0, seed=result.options.solver.seed)
+    xs = np.stack([tracks.xy[obs[:, q]] for q in range(3)], 1)
+    num, den = _ratios_along_line(model, a, b, c, xs)
+    ok = np.isfinite(num) & (den > 0)
+    if not ok.any():
+        return None
+    q1, med, q3 = np.percentile(num[ok] / den[ok], [25, 50, 75])
+    n1, d1 = _ratios_along_line(model, a, b, c, info.match[None])
+    in_model = float(np.linalg.norm(model.C[c] - model.C[b]) / max(np.linalg.norm(model.C[b] - model.C[a]), 1e-300))
+    return LineScale(float(med), float(0.5 * (q3 - q1)), float(n1[0] / d1[0]), in_model,
+                     int(ok.sum()), stage)
 
 
 def triplet_adjacency(triplets: np.ndarray) -> np.ndarray:

@@ -256,6 +256,7 @@ class TripletInspector(QDialog):
         else:
             out.append("none")
         out.append("</p>")
+        out.append(self._line_scale_html(t))
         if t.virtual_centre is not None:
             X = t.virtual_centre
             out.append(f"<p><b>Virtual camera centre</b><br>({X[0]:.3f}, {X[1]:.3f}, {X[2]:.3f}) in the model frame</p>")
@@ -267,6 +268,21 @@ class TripletInspector(QDialog):
                           f"<span style='color:{style.ROLE['epipole_2']}'>✚ e({names[o2]})</span>")
         out.append(f"<p style='color:{style.MUTED}'><b>Epipoles</b><br>" + "<br>".join(legend) + "</p>")
         return "".join(out)
+
+    def _line_scale_html(self, t: inspect_data.TripletInfo) -> str:
+        """Where c sits on the line, from all matches, from the virtual camera's one match, and in the model."""
+        ls = inspect_data.line_scale(self.result, t)
+        if ls is None:
+            return ""
+        a, b, c = (short_name(n) for n in t.names)
+        who = (f"virtual camera v{t.virtual}'s match" if t.match_is_virtual
+               else "the match a virtual camera would use (this run built none)")
+        return (f"<p><b>Scale along the line</b><br>baseline ratio r = |{b}{c}| / |{a}{b}|:<br>"
+                f"r = {ls.from_matches:.4f} ± {ls.spread:.4f} from its {ls.n_matches} 3-view matches (median ± half the "
+                f"interquartile range)<br>r = {ls.from_match:.4f} from {who}<br>"
+                f"r = {ls.in_model:.4f} in the model ({ls.model_stage})</p>"
+                f"<p style='color:{style.MUTED}'>A collinear triplet's tensors fix its line but not this ratio. "
+                "Linea takes it from all the matches; a virtual camera carries one match's value.</p>")
 
     def _draw_overlays(self, *_):
         t = self.info

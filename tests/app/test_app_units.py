@@ -33,6 +33,24 @@ def test_spring_layout_is_deterministic_and_finite():
     assert d.min() > 0.05  # nodes do not collapse
 
 
+def test_line_scale_of_collinear_triplets_follows_the_scene(mixed):
+    """The position of c along its triplet's line, from the matches and in the model, against the scene's truth."""
+    from core.synthetic import SceneOptions, make_scene
+
+    scene = make_scene(SceneOptions(layout="mixed", n_cameras=8, n_points=480, seed=1))  # as synthetic_result("mixed")
+    ks = np.flatnonzero(mixed.cover.kept & mixed.cover.collinear)
+    assert len(ks) >= 3
+    for k in ks:
+        info = inspect_data.triplet_info(mixed, int(k))
+        ls = inspect_data.line_scale(mixed, info)
+        a, b, c = info.cameras
+        truth = np.linalg.norm(scene.C[c] - scene.C[b]) / np.linalg.norm(scene.C[b] - scene.C[a])
+        assert ls.n_matches > 100 and ls.model_stage == "before BA"
+        assert abs(ls.from_matches / truth - 1) < 0.02  # 0.3 px noise: measured within 0.5 %
+        assert abs(ls.in_model / truth - 1) < 0.02  # measured within 0.5 %
+        assert abs(ls.from_match / truth - 1) < 0.3  # one match: measured up to 14 % off
+
+
 def test_sequence_layout_of_triplets_is_one_to_one():
     n = 12
     t = np.array([(a, b, c) for a in range(n) for b in range(a + 1, n) for c in range(b + 1, n)])
@@ -129,6 +147,7 @@ def test_view_data(mixed):
         for q in range(2):
             l = info.epipolar_lines[img, q]
             assert abs(l @ x) / np.hypot(l[0], l[1]) < 5.0
+    assert inspect_data.line_scale(r, inspect_data.triplet_info(r, int(np.flatnonzero(~r.cover.collinear)[0]))) is None
     g = inspect_data.triplet_info(r, int(np.flatnonzero(r.cover.kept & ~r.cover.collinear)[0]))
     assert not g.collinear and g.virtual is None and g.angle_deg >= g.angle_threshold_deg
     assert math.isfinite(g.averaging_residual)
