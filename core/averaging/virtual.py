@@ -13,6 +13,13 @@ the triplet's canonical frame (P_b = [I | 0], section 4.1.2, with the free a
 fixed by 3-view matches). Choosing X away from the epipoles keeps it off the
 line of centres, so the triplets (a, b, X), (a, c, X), (b, c, X) are in
 general position and rank-6 averaging applies to them.
+
+The chosen match is not used as measured: it is triangulated with the
+triplet's own cameras, whose position along the line comes from all its
+3-view matches, and projected back. The virtual camera's tensors then agree
+with that all-match geometry instead of carrying one match's noise (which
+put the uncalibrated focal length further off on 5 of 6 synthetic runs, and
+the reprojection before BA higher on 7 of 9; see `linea benchmark ablation`).
 """
 
 from __future__ import annotations
@@ -22,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import skew
-from ..recovery.euclidean import relative_poses
+from ..recovery.euclidean import relative_poses, triplet_poses
 from ..recovery.projective import cameras_collinear_canonical, collinear_basis, solve_third_camera, tensor_equations
 from .nview import PairBlocks
 
@@ -101,6 +108,20 @@ def choose_matches(owner: np.ndarray, xs: np.ndarray, F: np.ndarray, tp: np.ndar
     return out
 
 
+def reprojected_match(P: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The match x (V, 3, 3) triangulated with its triplet's cameras P (V, 3, 3, 4) and projected back.
+
+    The triplet's cameras come from all its 3-view matches; the reprojected
+    match agrees with them exactly, so the virtual camera's tensors carry
+    that all-match geometry rather than one match's noise.
+    """
+    rows = skew(x) @ P  # (V, 3, 3, 4): x_i x (P_i X) = 0
+    _, _, vt = np.linalg.svd(rows.reshape(len(P), 9, 4))
+    X = vt[:, -1]
+    y = np.einsum("vkij,vj->vki", P, X)
+    return y / np.where(np.abs(y[..., 2:3]) > 1e-300, y[..., 2:3], 1.0)
+
+
 def build_virtual_cameras(n_images: int, anchor: np.ndarray, triplets: np.ndarray, chosen_obs: np.ndarray,
                           xs_norm: np.ndarray, blocks: PairBlocks, calibrated: bool,
                           pair_corr: tuple | None = None, tri_corr: tuple | None = None) -> VirtualCameras:
@@ -116,14 +137,22 @@ def build_virtual_cameras(n_images: int, anchor: np.ndarray, triplets: np.ndarra
     tp = blocks.triplet_pair_index(triplets)
     nodes = n_images + np.arange(V)
     if calibrated:
-        # relative rotations R_ab (of pair ab) and R_bc: R_a R_b^T = R_ab, R_c R_b^T = R_bc^T
-        used = np.unique(tp[:, [0, 2]])
+        # relative rotations R_ab (of pair ab) and R_bc: R_a R_b^T = R_ab, R_c R_b^T = R_bc^T; then, where the
+        # triplet's own poses (its position along the line from all its 3-view matches) exist, those
+        used = np.unique(tp)
         remap = -np.ones(len(blocks.pairs), int)
         remap[used] = np.arange(len(used))
         owner, xi, xj = pair_corr
         keep = remap[owner] >= 0
-        R, _, _ = relative_poses(blocks.blocks[used], remap[owner[keep]], xi[keep], xj[keep])
+        R, t, _ = relative_poses(blocks.blocks[used], remap[owner[keep]], xi[keep], xj[keep])
         A = np.stack([R[remap[tp[:, 0]]], np.repeat(np.eye(3)[None], V, 0), np.swapaxes(R[remap[tp[:, 2]]], 1, 2)], 1)
+        if tri_corr is not None:
+            Rt, Ct, _ = triplet_poses(R[remap[tp]], t[remap[tp]], np.ones(V, bool), tri_corr)
+            P = np.concatenate([Rt, -(Rt @ Ct[..., None])], axis=-1)
+            ok = np.all(np.isfinite(P), axis=(1, 2, 3))
+            xs_norm = xs_norm.copy()
+            xs_norm[ok] = reprojected_match(P[ok], xs_norm[ok])
+            A[ok] = Rt[ok] @ np.swapaxes(Rt[ok, 1:2], 2, 3)
     else:
         M = blocks.triplet_matrices(triplets)
         owner, xa, xb, xc = tri_corr
@@ -131,7 +160,9 @@ def build_virtual_cameras(n_images: int, anchor: np.ndarray, triplets: np.ndarra
         tensor = tensor_equations(Pa, Mc, ec, np.swapaxes(M[:, 0:3, 6:9], 1, 2))
         a = solve_third_camera(Pa, Pb, Mc, collinear_basis(ec), owner, xa, xb, xc, V, tensor=tensor)
         Pc = Mc + ec[:, :, None] * a[:, None, :]
-        A = np.stack([Pa[:, :, :3], Pb[:, :, :3], Pc[:, :, :3]], 1)
+        P = np.stack([Pa, Pb, Pc], 1)
+        A = P[..., :3]
+        xs_norm = reprojected_match(P, xs_norm)
     T = skew(xs_norm) @ A  # (V, 3, 3, 3): F_iX for i = a, b, c
     T = T / np.maximum(np.linalg.norm(T, axis=(2, 3), keepdims=True), 1e-300)
     pairs = np.concatenate([np.stack([triplets[:, k], nodes], 1) for k in range(3)])

@@ -71,3 +71,21 @@ def test_auto_leaves_virtual_cameras_out_only_where_the_track_re_solve_decides()
     assert SolverOptions(virtual_cameras=True).virtual_cameras == "on"  # projects saved with the old flag
     with pytest.raises(ValueError, match="virtual camera setting"):
         SolverOptions(virtual_cameras="yes")
+
+
+def test_reprojected_match_lies_on_the_triplets_cameras(rng):
+    """Exact matches come back unchanged; noisy ones come back as the image of one point, near where they were."""
+    from core.averaging.virtual import reprojected_match
+
+    V = 50
+    P = rng.normal(size=(V, 3, 3, 4))
+    X = np.c_[rng.normal(size=(V, 3)) + [0, 0, 8], np.ones(V)]
+    x = np.einsum("vkij,vj->vki", P, X)
+    x = x / x[..., 2:3]
+    assert np.abs(reprojected_match(P, x) - x).max() < 1e-10
+    noisy = x.copy()
+    noisy[..., :2] += 1e-3 * rng.normal(size=(V, 3, 2))
+    y = reprojected_match(P, noisy)
+    s = np.linalg.svd((skew(y) @ P).reshape(V, 9, 4), compute_uv=False)
+    assert np.all(s[:, 3] < 1e-10 * s[:, 0])  # one point X' is seen at y in all three images
+    assert np.all(np.abs(y[..., 2] - 1) < 1e-12) and np.abs(y - noisy).max() < 0.05
