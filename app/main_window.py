@@ -11,7 +11,7 @@ its signals, so the window repaints and resizes during every stage.
 and exits 0 (non-zero on failure, with the exit codes of `linea reconstruct`):
 the scripted form used by CI and for the README screenshots, which are made with
 
-    xvfb-run -a -s "-screen 0 1600x1000x24" linea resources/samples/kitti06 --run --method vc \
+    xvfb-run -a -s "-screen 0 1600x1000x24" linea resources/samples/kitti06 --run --method vc --virtual-cameras on \
         --select 7 --screenshot resources/screenshots/main_window.png \
         --screenshot-inspector resources/screenshots/triplet_inspector.png \
         --screenshot-3d resources/screenshots/scene_3d.png --exit
@@ -785,6 +785,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--save-project", metavar="DIR", help="save the project here after the run")
     g = p.add_argument_group("settings (default: core's defaults, as in linea reconstruct)")
     g.add_argument("--method", choices=["auto", "vc", "r4", "gpsfm", "gesfm"])
+    g.add_argument("--virtual-cameras", choices=["auto", "on", "off"])
     cal = g.add_mutually_exclusive_group()
     cal.add_argument("--calibration", metavar="FILE")
     cal.add_argument("--focal", type=float, metavar="PX")
@@ -814,6 +815,8 @@ def _apply_cli_settings(window: MainWindow, a) -> None:
     o = replace(o, frontend=fe)
     if a.method:
         o = replace(o, method=a.method)
+    if a.virtual_cameras:
+        o = replace(o, solver=replace(o.solver, virtual_cameras=a.virtual_cameras))
     if a.calibration:
         o = replace(o, calibration=str(Path(a.calibration).resolve()), focal=None, uncalibrated=False)
     elif a.focal:
