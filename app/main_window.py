@@ -306,9 +306,15 @@ class MainWindow(QMainWindow):
         if kind == "project":
             return self.load_project(path)
         self._set_input(path, project_dir=None)
+        dropped = self.settings.forget_suggested_calibration()
+        if dropped is not None:
+            log.info("no longer using %s, the calibration file of the previous folder", dropped)
         found = self.settings.suggest_calibration(self.input_path)
         if found is not None:
             log.info("using the calibration file found in the folder: %s (change it in Settings)", found)
+        elif self.settings.calibration_source() == "file":
+            log.warning("still using the calibration file chosen before, %s: check that it fits these images",
+                        self.settings.calib_file.text().strip())
         log.info("opened %s %s", {"images": "image folder", "database": "COLMAP database", "tracks": "track file"}[kind], path)
         return True
 

@@ -57,6 +57,7 @@ class SettingsPanel(QWidget):
         d = PipelineOptions()
         fe, cov = FrontendOptions(), CoverOptions()
         self._base = d
+        self._suggested: Path | None = None  # a calibration file taken from the open folder
 
         # method
         self.method = QComboBox()
@@ -270,8 +271,23 @@ class SettingsPanel(QWidget):
             if f.is_file():
                 self.calib_file.setText(str(f))
                 self.calibration.setCurrentIndex(self.calibration.findData("file"))
+                self._suggested = f
                 return f
         return None
+
+    def forget_suggested_calibration(self) -> Path | None:
+        """Drop a calibration file that `suggest_calibration` took from the previous folder; returns it.
+
+        It describes that folder's camera, not the next one's: carried over,
+        it gives a wrong model without a word. A file the user chose (or
+        edited) stays, and the caller says so.
+        """
+        f, self._suggested = self._suggested, None
+        if f is None or self.calibration_source() != "file" or self.calib_file.text().strip() != str(f):
+            return None
+        self.calib_file.setText("")
+        self.calibration.setCurrentIndex(self.calibration.findData("exif"))
+        return f
 
     def set_enabled_for_run(self, enabled: bool) -> None:
         for w in self.widgets():

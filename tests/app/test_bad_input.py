@@ -156,3 +156,23 @@ def test_a_crash_inside_a_stage_is_an_error_dialog_and_the_window_stays_usable(w
     monkeypatch.undo()
     assert window.act_run.isEnabled() and not window.is_running()
     assert _run_and_wait(window) == "done" and window.result is not None  # and it still works
+
+
+def test_a_new_folder_does_not_inherit_the_previous_folders_calibration(window, tmp_path, sample6):
+    """calib.txt found in one folder describes that camera: opening a folder without one drops it, with a log line."""
+    other = tmp_path / "other"
+    other.mkdir()
+    for f in sorted(sample6.glob("*.png"))[:3]:
+        shutil.copy2(f, other / f.name)
+    s = window.settings
+    assert window.open_path(sample6) and s.calibration_source() == "file"
+    assert window.open_path(other)
+    assert s.calibration_source() == "exif" and s.calib_file.text() == ""
+    assert "calibration file of the previous folder" in window.log_panel.plain_text()
+    assert window.open_path(sample6) and s.calibration_source() == "file"  # found again
+    chosen = tmp_path / "K.txt"
+    chosen.write_text("700 0 600\n0 700 180\n0 0 1\n")
+    s.calib_file.setText(str(chosen))  # the user's own choice stays, with a warning
+    assert window.open_path(other)
+    assert s.calibration_source() == "file" and s.calib_file.text() == str(chosen)
+    assert "still using the calibration file chosen before" in window.log_panel.plain_text()
