@@ -168,5 +168,5 @@ def _plot(out: Path, rows: list[dict]) -> None:
                   for s in REFINE_STEPS]
             series[f"{name}: {label}"] = (list(range(len(REFINE_STEPS))), ys)
     if series:
-        plot(out / "ablation.png", series, "refinement: " + " -> ".join(REFINE_STEPS), "position error before BA (m)",
-             "What each stage adds (calibrated)", logy=True)
+        plot(out / "ablation.png", series, "refinement (each step adds to the one before)", "position error before BA (m)",
+             "What each stage adds (calibrated)", logy=True, xticks=list(REFINE_STEPS))

@@ -110,7 +110,7 @@ def peer_row(result, truth=None) -> dict:
 
 
 def plot(path: Path, series: dict, xlabel: str, ylabel: str, title: str, loglog: bool = False,
-         logy: bool = False) -> bool:
+         logy: bool = False, xticks: list[str] | None = None) -> bool:
     """A line plot of {label: (x, y)}; False when matplotlib is missing (an optional extra)."""
     try:
         import matplotlib
@@ -119,18 +119,24 @@ def plot(path: Path, series: dict, xlabel: str, ylabel: str, title: str, loglog:
         import matplotlib.pyplot as plt
     except ImportError:
         return False
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    crowded = len(series) > 6  # then the legend goes beside the axes, not over the lines
+    fig, ax = plt.subplots(figsize=(10, 4.5) if crowded else (6, 4), dpi=120)
     for label, (x, y) in series.items():
         ax.plot(x, y, "o-", label=label)
     if loglog:
         ax.set_xscale("log")
     if loglog or logy:
         ax.set_yscale("log")
+    if xticks is not None:
+        ax.set_xticks(range(len(xticks)), xticks)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize="small")
+    if crowded:
+        ax.legend(fontsize="x-small", loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0)
+    else:
+        ax.legend(fontsize="small")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
