@@ -348,6 +348,7 @@ class MainWindow(QMainWindow):
         self.work_dir = project_dir if project_dir is not None else projects.session_folder(self.input_path)
         if self.result is not None and self.result_path != self.input_path:
             self._show_result(None)
+        self.graph_view.canvas.set_placeholder(f"Viewing graph\n\n{path.name} is open: press Run.")
         self.progress_panel.reset()
         self._set_running(False)
         self._update_title()

@@ -228,6 +228,11 @@ class GraphCanvas(QGraphicsView):
         self.scene().clear()
         self._auto_fit = True
 
+    def set_placeholder(self, text: str) -> None:
+        """The text shown while the scene is empty (it says what to do next)."""
+        self.placeholder = text
+        self.viewport().update()
+
     def fit(self):
         """Frame everything (and go back to refitting on resize)."""
         self._auto_fit = True

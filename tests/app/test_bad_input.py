@@ -176,3 +176,9 @@ def test_a_new_folder_does_not_inherit_the_previous_folders_calibration(window, 
     assert window.open_path(other)
     assert s.calibration_source() == "file" and s.calib_file.text() == str(chosen)
     assert "still using the calibration file chosen before" in window.log_panel.plain_text()
+
+
+def test_with_a_folder_open_the_graph_says_to_press_run(window, sample6):
+    assert window.graph_view.canvas.placeholder.endswith("Open an image folder and press Run.")
+    assert window.open_path(sample6)
+    assert window.graph_view.canvas.placeholder.endswith(f"{sample6.name} is open: press Run.")
