@@ -131,14 +131,15 @@ def build_virtual_cameras(n_images: int, anchor: np.ndarray, triplets: np.ndarra
     homogeneous normalised coordinates (K^-1 x calibrated, Hartley
     otherwise); blocks the measured normalised tensors. Calibrated needs
     pair_corr (owner over blocks' pairs, xi, xj) for the cheirality of E_ib;
-    uncalibrated needs tri_corr (owner over triplets, xa, xb, xc) for a.
+    tri_corr (owner over triplets, xa, xb, xc) gives the triplet's own
+    cameras (uncalibrated: needed, for a), from which the match is reprojected.
     """
     V = len(triplets)
     tp = blocks.triplet_pair_index(triplets)
     nodes = n_images + np.arange(V)
     if calibrated:
-        # relative rotations R_ab (of pair ab) and R_bc: R_a R_b^T = R_ab, R_c R_b^T = R_bc^T; then, where the
-        # triplet's own poses (its position along the line from all its 3-view matches) exist, those
+        # relative rotations R_ab (of pair ab) and R_bc: R_a R_b^T = R_ab, R_c R_b^T = R_bc^T; where the triplet's
+        # own poses exist (its position along the line from all its 3-view matches), its rotations and match
         used = np.unique(tp)
         remap = -np.ones(len(blocks.pairs), int)
         remap[used] = np.arange(len(used))
