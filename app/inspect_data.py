@@ -15,7 +15,7 @@ import numpy as np
 
 from core.averaging.nview import PairBlocks
 from core.averaging.virtual import choose_matches
-from core.geometry import skew
+from core.geometry import homogeneous, skew
 from core.graph.collinearity import triplet_epipoles
 from core.graph.tracks import triplet_correspondences
 
@@ -327,13 +327,13 @@ def _ratios_along_line(model, a: int, b: int, c: int, xs: np.ndarray) -> tuple[n
     Ca, Cb, Cc = model.C[a], model.C[b], model.C[c]
     base = max(np.linalg.norm(Cb - Ca), 1e-300)
     u = (Cc - Cb) / max(np.linalg.norm(Cc - Cb), 1e-300)
-    h = lambda x: np.c_[x, np.ones(len(x))]  # noqa: E731
-    rows = np.concatenate([skew(h(xs[:, 0])) @ model.P[a], skew(h(xs[:, 1])) @ model.P[b]], axis=1)
+    x = homogeneous(xs)
+    rows = np.concatenate([skew(x[:, 0]) @ model.P[a], skew(x[:, 1]) @ model.P[b]], axis=1)
     X = np.linalg.svd(rows)[2][:, -1]
     X = X[:, :3] / np.where(np.abs(X[:, 3:]) > 1e-300, X[:, 3:], np.nan)
     KR = model.K[c] @ model.R[c]
-    p = np.cross(h(xs[:, 2]), (X - Cb) @ KR.T)
-    q = np.cross(h(xs[:, 2]), np.broadcast_to(KR @ u, p.shape))
+    p = np.cross(x[:, 2], (X - Cb) @ KR.T)
+    q = np.cross(x[:, 2], np.broadcast_to(KR @ u, p.shape))
     return np.sum(p * q, axis=1) / base, np.sum(q * q, axis=1)
 
 

@@ -36,6 +36,7 @@ from PySide6.QtWidgets import (QApplication, QDockWidget, QFileDialog, QLabel, Q
 from core import __version__
 from core.errors import InputError
 from core.pipeline import CACHE_FILES, IMAGE_SUFFIXES, PipelineOptions
+from core.solver import VIRTUAL_CAMERAS
 
 from . import project as projects
 from . import style
@@ -792,7 +793,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--save-project", metavar="DIR", help="save the project here after the run")
     g = p.add_argument_group("settings (default: core's defaults, as in linea reconstruct)")
     g.add_argument("--method", choices=["auto", "vc", "r4", "gpsfm", "gesfm"])
-    g.add_argument("--virtual-cameras", choices=["auto", "on", "off"])
+    g.add_argument("--virtual-cameras", choices=VIRTUAL_CAMERAS)
     cal = g.add_mutually_exclusive_group()
     cal.add_argument("--calibration", metavar="FILE")
     cal.add_argument("--focal", type=float, metavar="PX")

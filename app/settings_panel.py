@@ -21,6 +21,7 @@ from core.errors import InputError
 from core.frontend.run import FrontendOptions
 from core.graph.cover import CoverOptions
 from core.pipeline import PipelineOptions
+from core.solver import VIRTUAL_CAMERAS
 
 METHODS = [
     ("auto", "Auto", "Picks R4 when every candidate triplet is collinear, VC otherwise, and says why in the log."),
@@ -67,8 +68,8 @@ class SettingsPanel(QWidget):
         self.method.setToolTip("Averaging method. " + " ".join(f"{label}: {tip}" for _, label, tip in METHODS[:3]))
 
         self.virtual = QComboBox()
-        for key, label in (("auto", "Auto"), ("on", "On"), ("off", "Off")):
-            self.virtual.addItem(label, key)
+        for key in VIRTUAL_CAMERAS:
+            self.virtual.addItem(key.capitalize(), key)
         self.virtual.setToolTip("VC's virtual cameras (paper section 4.2). Auto: built, except for calibrated runs, "
                                 "whose centres are re-solved from all tracks and came out the same without them. "
                                 "On: always, to see what they change in the triplet inspector.")

@@ -24,8 +24,8 @@ from .graph.cover import TripletCover, build_cover
 from .graph.tracks import Tracks, build_tracks
 from .graph.viewgraph import ViewGraph
 from .model import Model
-from .solver import (Averaged, SolverOptions, add_virtual_cameras, builds_virtual_cameras, average_tensors, calibrated_path, choose_method,
-                     recover_models)
+from .solver import (Averaged, SolverOptions, add_virtual_cameras, average_tensors, builds_virtual_cameras,
+                     calibrated_path, choose_method, recover_models)
 
 log = logging.getLogger(__name__)
 
@@ -315,9 +315,10 @@ def make_cover(graph: ViewGraph, options: PipelineOptions, progress=None) -> tup
 def run_averaging(inputs: Inputs, cover: TripletCover, options: PipelineOptions, progress=None, cancel=None) -> Averaged:
     graph = inputs.graph
     virtual = None
-    calibrated = calibrated_path(graph, "vc") if cover.method == "vc" else False
-    if cover.method == "vc" and builds_virtual_cameras(options.solver, calibrated):
-        virtual = add_virtual_cameras(graph, inputs.tracks, cover, calibrated, options.solver)
+    if cover.method == "vc":
+        calibrated = calibrated_path(graph, "vc")
+        if builds_virtual_cameras(options.solver, calibrated):
+            virtual = add_virtual_cameras(graph, inputs.tracks, cover, calibrated, options.solver)
     return average_tensors(graph, cover, virtual, options.solver, progress=_stage_progress(progress, "averaging"),
                            cancel=cancel)
 
