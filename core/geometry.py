@@ -35,6 +35,17 @@ def project_to_so3(m: np.ndarray) -> np.ndarray:
     return u @ vt
 
 
+_W = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def essential_rotations(E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The two rotations R (..., 2, 3, 3) with E ~ [t]x R, and the unit t (..., 3) up to sign, of each E (..., 3, 3)."""
+    U, _, Vt = np.linalg.svd(E)
+    U = U * np.sign(np.linalg.det(U))[..., None, None]
+    Vt = Vt * np.sign(np.linalg.det(Vt))[..., None, None]
+    return np.stack([U @ _W @ Vt, U @ _W.T @ Vt], axis=-3), U[..., :, 2]
+
+
 def rotation_angle_deg(r: np.ndarray) -> np.ndarray:
     """Rotation angle of each rotation matrix r (..., 3, 3), in degrees.
 

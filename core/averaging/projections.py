@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import essential_rotations, project_to_so3, skew, vex
+from .nview import triplet_upper_blocks
+
 
 def _sym(Z: np.ndarray) -> np.ndarray:
     return 0.5 * (Z + np.swapaxes(Z, -1, -2))
@@ -59,6 +62,103 @@ def project_essential_blocks(B: np.ndarray) -> np.ndarray:
     return (U[..., :, :2] * m[..., None, None]) @ Vt[..., :2, :]
 
 
+_GENERATORS = skew(np.eye(3))  # [e_k]x, k = 0, 1, 2
+_PAIRS = ((0, 1), (0, 2), (1, 2))  # the upper blocks ab, ac, bc
+# sign patterns of the blocks (ab, ac, bc) up to a global sign, which C -> -C absorbs
+_SIGNS = np.array([[1, 1, 1], [1, 1, -1], [1, -1, 1], [-1, 1, 1]], dtype=float)
+
+
+def triplet_rotations(B: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
+    """Camera rotations (m, 3, 3, 3) of triplets (a, b, c) with R_a = I, from their upper blocks B (m, 3, 3, 3).
+
+    Each block E_pq ~ R_p [C_p - C_q]x R_q^T gives two candidates for R_p R_q^T,
+    a half turn about the baseline apart. Without `reference` the choice
+    closes the cycle R_ab R_bc = R_ac best; with reference rotations (m, 3, 3, 3)
+    each block takes the candidate nearer to theirs, which holds an iteration
+    to the branch it started on. The rotations then spread the closure error
+    over the three blocks (one chordal round).
+    """
+    T = lambda M: np.swapaxes(M, -1, -2)
+    cand = essential_rotations(B)[0]  # (m, 3, 2, 3, 3)
+    r = np.arange(len(B))
+    if reference is None:
+        ab, ac, bc = cand[:, 0], cand[:, 1], cand[:, 2]
+        gap = np.linalg.norm(ab[:, :, None, None] @ bc[:, None, None, :] - ac[:, None, :, None], axis=(-2, -1))
+        pick = np.stack(np.unravel_index(gap.reshape(len(B), -1).argmin(axis=1), (2, 2, 2)), axis=1)
+    else:
+        rel = np.stack([reference[:, p] @ T(reference[:, q]) for p, q in _PAIRS], axis=1)  # (m, 3, 3, 3)
+        pick = np.linalg.norm(cand - rel[:, :, None], axis=(-2, -1)).argmin(axis=2)
+    Rab, Rac, Rbc = (cand[r, b, pick[:, b]] for b in range(3))
+    Rb = T(Rab)
+    Rc = project_to_so3(T(Rac) + T(Rbc) @ Rb)
+    Rb = project_to_so3(T(Rab) + Rbc @ Rc)
+    return np.stack([np.repeat(np.eye(3)[None], len(B), 0), Rb, Rc], axis=1)
+
+
+def triangle_norms(Z: np.ndarray) -> np.ndarray:
+    """Block norms (m, 3) of the consistent triplets whose blocks point the way Z's do, up to a scale each.
+
+    With the rotations fixed, R_p^T E_pq R_q = [C_p - C_q]x gives each
+    baseline's direction; the three must close (ab + bc = ac), which fixes
+    their lengths up to one scale, whatever the norms of Z's blocks.
+    """
+    B = triplet_upper_blocks(Z)
+    R = triplet_rotations(B)
+    T = lambda M: np.swapaxes(M, -1, -2)
+    d = np.stack([vex(T(R[:, 0]) @ B[:, 0] @ R[:, 1]), vex(T(R[:, 0]) @ B[:, 1] @ R[:, 2]),
+                  vex(T(R[:, 1]) @ B[:, 2] @ R[:, 2])], axis=1)
+    d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-300)
+    _, _, vt = np.linalg.svd(np.stack([d[:, 0], -d[:, 1], d[:, 2]], axis=2))  # ab - ac + bc = 0
+    return np.abs(vt[:, -1])
+
+
+def project_consistent_essential(Z: np.ndarray, block_weights: np.ndarray | None = None,
+                                 reference: np.ndarray | None = None) -> np.ndarray:
+    """GESFM's set (paper eq. 8): triplet matrices of three calibrated cameras, E_pq = R_p [C_p - C_q]x R_q^T.
+
+    This is the set of rank 6 with paired eigenvalues whose X + Y is a block
+    rotation; it is parametrised here directly. Rotations come from the
+    blocks (`triplet_rotations`), then the centres by linear least squares,
+    which is exact for fixed rotations. One scale per triplet ties the norms
+    of its three blocks to its baselines; each block keeps its own sign
+    (an essential matrix and its negative are the same geometry), chosen
+    among the four patterns by the best fit. `block_weights` (m, 3) weigh
+    the blocks (ab, ac, bc) in that least squares; `reference` rotations
+    pick the rotation branches (see `triplet_rotations`).
+    """
+    Z = _sym(Z)
+    m = len(Z)
+    if m == 0:
+        return Z
+    B = triplet_upper_blocks(Z)
+    R = triplet_rotations(B, reference)
+    T = lambda M: np.swapaxes(M, -1, -2)
+    # column k of block pq: vec(R_p [e_k]x R_q^T), since E_pq is linear in C_p - C_q
+    W = [(R[:, p, None] @ _GENERATORS @ T(R[:, q, None])).reshape(m, 3, 9) for p, q in _PAIRS]
+    A = np.zeros((m, 3, 9, 6))  # rows: blocks ab, ac, bc; columns: C_b, C_c (C_a = 0)
+    A[:, 0, :, 0:3] = -T(W[0])
+    A[:, 1, :, 3:6] = -T(W[1])
+    A[:, 2, :, 0:3] = T(W[2])
+    A[:, 2, :, 3:6] = -T(W[2])
+    z = B.reshape(m, 3, 9)
+    wb = np.ones((m, 3)) if block_weights is None else block_weights
+    Aw = (A * wb[:, :, None, None]).reshape(m, 27, 6)
+    N = T(Aw) @ A.reshape(m, 27, 6)
+    g = (T(A) @ (z * wb[:, :, None])[..., None])[..., 0]  # (m, 3 blocks, 6): A^T W z split by block
+    rhs = np.einsum("sb,mbc->msc", _SIGNS, g)  # (m, 4, 6)
+    C = np.linalg.solve(N[:, None], rhs[..., None])[..., 0]
+    gain = np.einsum("msc,msc->ms", rhs, C)  # weighted ||fit||^2 of each sign pattern
+    best = gain.argmax(axis=1)
+    r = np.arange(m)
+    fit = (A @ C[r, best][:, None, :, None])[..., 0] * _SIGNS[best][:, :, None]
+    fit = fit.reshape(m, 3, 3, 3)
+    out = np.zeros_like(Z)
+    for blk, (p, q) in enumerate(_PAIRS):
+        out[:, 3 * p:3 * p + 3, 3 * q:3 * q + 3] = fit[:, blk]
+        out[:, 3 * q:3 * q + 3, 3 * p:3 * p + 3] = np.swapaxes(fit[:, blk], 1, 2)
+    return out
+
+
 PROJECTIONS = {
     "rank6": lambda Z: project_rank(Z, 6),
     "rank4": lambda Z: project_rank(Z, 4),
@@ -66,4 +166,5 @@ PROJECTIONS = {
     "signature22": lambda Z: project_signature(Z, 2, 2),
     "essential6": lambda Z: project_paired(Z, 3),
     "essential4": lambda Z: project_paired(Z, 2),
+    "consistent_essential": project_consistent_essential,
 }

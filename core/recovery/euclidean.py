@@ -17,23 +17,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import project_to_so3, rotation_angle_deg
+from ..geometry import essential_rotations, project_to_so3, rotation_angle_deg
 from .projective import solve_third_camera
-
-_W = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
 
 def essential_candidates(E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The four (R, t) with E ~ [t]x R, |t| = 1, for each E (P, 3, 3): shapes (P, 4, 3, 3), (P, 4, 3)."""
-    U, _, Vt = np.linalg.svd(E)
-    U = U * np.sign(np.linalg.det(U))[:, None, None]
-    Vt = Vt * np.sign(np.linalg.det(Vt))[:, None, None]
-    R1 = U @ _W @ Vt
-    R2 = U @ _W.T @ Vt
-    t = U[:, :, 2]
-    R = np.stack([R1, R1, R2, R2], axis=1)
-    T = np.stack([t, -t, t, -t], axis=1)
-    return R, T
+    R, t = essential_rotations(E)
+    return np.repeat(R, 2, axis=1), np.stack([t, -t, t, -t], axis=1)
 
 
 def two_view_depths(R: np.ndarray, t: np.ndarray, xi: np.ndarray, xj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
