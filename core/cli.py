@@ -58,6 +58,7 @@ class StageProgress:
 
 
 def _reconstruct_parser(sub):
+    from .averaging.admm import ESSENTIAL_CONSTRAINTS, AveragingOptions
     from .graph.cover import CoverOptions
     from .solver import REFINE_STEPS, VIRTUAL_CAMERAS, SolverOptions
 
@@ -80,6 +81,9 @@ def _reconstruct_parser(sub):
                         "calibrated runs with --refine tracks, where they were measured to change nothing")
     p.add_argument("--no-virtual-cameras", dest="virtual_cameras", action="store_const", const="off",
                    help="the same as --virtual-cameras off")
+    p.add_argument("--essential-constraints", default=AveragingOptions.essential_constraints, choices=ESSENTIAL_CONSTRAINTS,
+                   help="calibrated averaging (GESFM, and VC's): the paired spectrum and essential blocks (spectral), "
+                        "or the paper's eq. 8 in full, X + Y a block rotation too (eq8)")
     p.add_argument("--no-ba", action="store_true", help="skip bundle adjustment")
     p.add_argument("--threads", type=int, default=0, help="worker processes for features and matching (0: all cores)")
     p.add_argument("--seed", type=int, default=0, help="random seed (RANSAC, sampling); the run is deterministic for a seed")
@@ -93,6 +97,7 @@ def _reconstruct_parser(sub):
 
 
 def _options_from_args(a):
+    from .averaging.admm import AveragingOptions
     from .frontend.run import FrontendOptions
     from .graph.cover import CoverOptions
     from .pipeline import PipelineOptions
@@ -106,7 +111,8 @@ def _options_from_args(a):
     return PipelineOptions(method=a.method, calibration=a.calibration, focal=a.focal, uncalibrated=a.uncalibrated,
                            frontend=frontend,
                            solver=SolverOptions(cover=cover, seed=a.seed, refine=a.refine,
-                                                virtual_cameras=a.virtual_cameras),
+                                                virtual_cameras=a.virtual_cameras,
+                                                averaging=AveragingOptions(essential_constraints=a.essential_constraints)),
                            bundle_adjustment=not a.no_ba, seed=a.seed)
 
 

@@ -94,6 +94,7 @@ class Result:
             "method_decision": self.decision,
             "averaging": {"setting": self.averaged.method, "iterations": self.averaged.result.iterations,
                           "converged": self.averaged.result.converged,
+                          "essential_constraints": self.averaged.result.essential_constraints,
                           "triplets_averaged": int(len(self.averaged.triplets))},
             "models": [{"n_registered": m.n_registered, "n_points": int(len(m.points)),
                         "mean_reprojection_error_px": m.mean_reprojection_error(),

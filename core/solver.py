@@ -232,7 +232,7 @@ def average_tensors(graph: ViewGraph, cover: TripletCover, virtual: VirtualCamer
         recover = np.concatenate([recover, np.ones(len(vt), bool)])
     if len(triplets) == 0:
         raise ReconstructionError(f"the {method} cover is empty: no usable triplet of images")
-    res = average(blocks, triplets, setting, options.averaging, progress=progress, cancel=cancel)
+    res = average(blocks, triplets, setting, options.averaging, progress=progress, cancel=cancel, collinear=collinear)
     if not res.converged and not (cancel is not None and cancel()):
         log.warning("the %s averaging stopped at its cap of %d iterations without converging (primal %.1e, dual "
                     "%.1e, tolerance %.0e): the averaged tensors may still be moving", setting, res.iterations,

@@ -72,7 +72,8 @@ def test_ablation_runs_every_configuration(tmp_path):
     out = bench("ablation", "--scenes", "line", "--seeds", 0, "--cameras", 8, "--no-ba", "--out", tmp_path)
     r = json.loads((tmp_path / "results.json").read_text())
     cal = [row["configuration"] for row in r["calibrated"]]
-    assert len(cal) == 12 and "VC, no virtual cameras, refine none" in cal and "GESFM, refine tracks" in cal
+    assert len(cal) == 18 and "VC, no virtual cameras, refine none" in cal and "GESFM, refine tracks" in cal
+    assert "VC, eq. 8, refine none" in cal and "GESFM, eq. 8, refine none" in cal
     assert [row["configuration"] for row in r["uncalibrated"]] == ["R4", "VC", "VC, no virtual cameras", "GPSFM"]
     vc = {row["configuration"]: row for row in r["calibrated"]}
     assert vc["VC, refine none"]["runs"] == 1 and vc["VC, refine none"]["cameras_from"] == "stitched"

@@ -1,10 +1,11 @@
 """`linea benchmark ablation`: what each stage adds, measured on the same inputs through every configuration.
 
-Calibrated configurations: R4, VC, VC without its virtual cameras and GESFM,
-each through the paper's chain alone (`--refine none`: averaged tensors ->
-cameras per triplet -> stitching) and with the refinement steps added one at
-a time (`rotations`: measured pair rotations and rotation averaging;
-`tracks`: also the centre re-solve from all tracks, the default).
+Calibrated configurations: R4, VC, VC without its virtual cameras, and VC
+and GESFM with the paper's eq. 8 in place of the paired spectrum, each
+through the paper's chain alone (`--refine none`: averaged tensors -> cameras
+per triplet -> stitching) and with the refinement steps added one at a time
+(`rotations`: measured pair rotations and rotation averaging; `tracks`: also
+the centre re-solve from all tracks, the default).
 Uncalibrated configurations: R4, VC, VC without virtual cameras and GPSFM
 (there is no track re-solve without a calibration).
 
@@ -32,9 +33,12 @@ from .kitti import PAPER_06, read_snippet, subsequence_input, subsequences
 from .synthetic import prepare
 
 SCENES = ("line", "kitti", "mixed")
-METHODS = {"R4": ("r4", "auto"), "VC": ("vc", "on"), "VC, no virtual cameras": ("vc", "off")}
-CALIBRATED = {**METHODS, "GESFM": ("gesfm", "auto")}
-UNCALIBRATED = {**METHODS, "GPSFM": ("gpsfm", "auto")}
+# label: (method, virtual cameras, GESFM's essential constraints)
+METHODS = {"R4": ("r4", "auto", "spectral"), "VC": ("vc", "on", "spectral"),
+           "VC, no virtual cameras": ("vc", "off", "spectral")}
+CALIBRATED = {**METHODS, "VC, eq. 8": ("vc", "on", "eq8"),
+              "GESFM": ("gesfm", "auto", "spectral"), "GESFM, eq. 8": ("gesfm", "auto", "eq8")}
+UNCALIBRATED = {**METHODS, "GPSFM": ("gpsfm", "auto", "spectral")}
 METRICS = ("position_error_before_ba", "position_error", "reprojection_px_before_ba", "reprojection_px",
            "registered_fraction", "seconds", "seconds_before_ba")
 
@@ -42,10 +46,12 @@ METRICS = ("position_error_before_ba", "position_error", "reprojection_px_before
 def configurations(calibrated: bool) -> list[tuple[str, PipelineOptions]]:
     """(label, options) of every configuration for calibrated or uncalibrated input."""
     out = []
-    for label, (method, virtual) in (CALIBRATED if calibrated else UNCALIBRATED).items():
+    for label, (method, virtual, constraints) in (CALIBRATED if calibrated else UNCALIBRATED).items():
         for step in REFINE_STEPS if calibrated else ("none",):
             options = PipelineOptions(method=method, uncalibrated=not calibrated)
-            options = replace(options, solver=replace(options.solver, virtual_cameras=virtual, refine=step))
+            averaging = replace(options.solver.averaging, essential_constraints=constraints)
+            options = replace(options, solver=replace(options.solver, virtual_cameras=virtual, refine=step,
+                                                      averaging=averaging))
             out.append((f"{label}, refine {step}" if calibrated else label, options))
     return out
 

@@ -267,8 +267,9 @@ def triplet_errors(blocks: PairBlocks, triplets: np.ndarray, method: str, iterat
     pairs = np.concatenate([np.stack([3 * k, 3 * k + 1], 1), np.stack([3 * k, 3 * k + 2], 1), np.stack([3 * k + 1, 3 * k + 2], 1)])
     own = PairBlocks(3 * m, pairs, np.concatenate([blocks.blocks[tp[:, 0]], blocks.blocks[tp[:, 1]], blocks.blocks[tp[:, 2]]]))
     local = np.stack([3 * k, 3 * k + 1, 3 * k + 2], 1)
+    # the spectral sets only: a triplet alone gives no scale to eq. 8's block norms
     res = average(own, local, method, AveragingOptions(data_weight=1.0, max_iterations=iterations, tolerance=0.0,
-                                                       adaptive_rho=False))
+                                                       adaptive_rho=False, essential_constraints="spectral"))
     return res.triplet_distance
 
 

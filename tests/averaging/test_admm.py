@@ -5,8 +5,9 @@ import pytest
 
 from core.averaging.admm import AveragingOptions, average
 from core.averaging.nview import PairBlocks, hartley_normalisers, normalise_blocks, spectrum, triplet_consistency
-from core.averaging.projections import project_essential_blocks, project_paired, project_rank
-from core.geometry import unit_frobenius
+from core.averaging.projections import (project_consistent_essential, project_essential_blocks, project_paired,
+                                        project_rank, triangle_norms)
+from core.geometry import project_to_so3, skew, unit_frobenius
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 
 CASES = [("random", False, "gpsfm", 6), ("random", True, "gesfm", 6), ("line", False, "r4f", 4), ("line", True, "r4e", 4)]
@@ -40,12 +41,84 @@ def test_projections_land_in_their_sets(rng):
     assert np.allclose(s[:, 0], s[:, 1]) and np.allclose(s[:, 2], 0)
 
 
+def calibrated_triplets(rng, m, collinear=False):
+    """(m, 9, 9) consistent triplet matrices E_pq = R_p [C_p - C_q]x R_q^T, and their centres."""
+    R = project_to_so3(rng.normal(size=(m, 3, 3, 3)))
+    C = rng.normal(size=(m, 3, 3))
+    if collinear:
+        C[:, 2] = C[:, 0] + 0.7 * (C[:, 1] - C[:, 0])
+    M = np.zeros((m, 9, 9))
+    for p in range(3):
+        for q in range(3):
+            if p != q:
+                M[:, 3 * p:3 * p + 3, 3 * q:3 * q + 3] = R[:, p] @ skew(C[:, p] - C[:, q]) @ np.swapaxes(R[:, q], 1, 2)
+    return M, C
+
+
+def test_eq8_projection_is_exact_on_consistent_triplets_and_idempotent(rng):
+    for collinear in (False, True):
+        M, _ = calibrated_triplets(rng, 30, collinear)
+        assert np.abs(project_consistent_essential(M) - M).max() < 1e-12
+        flipped = M.copy()  # an essential matrix and its negative are the same geometry
+        flipped[:, 0:3, 3:6] *= -1
+        flipped[:, 3:6, 0:3] *= -1
+        assert np.abs(project_consistent_essential(flipped) - flipped).max() < 1e-12
+    Z = rng.normal(size=(20, 9, 9))
+    X = project_consistent_essential(Z + np.swapaxes(Z, 1, 2))
+    assert np.abs(project_consistent_essential(X) - X).max() < 1e-12
+    w = np.sort(np.linalg.eigvalsh(X), axis=1)  # it lands in GESFM's spectral set too
+    assert np.allclose(w[:, :3], -w[:, ::-1][:, :3]) and np.abs(w[:, 3:6]).max() < 1e-12
+
+
+def test_eq8_projection_moves_noisy_triplets_closer_to_the_truth_than_the_spectral_one(rng):
+    M, _ = calibrated_triplets(rng, 200)
+    noise = 0.02 * rng.normal(size=M.shape)
+    N = M + noise + np.swapaxes(noise, 1, 2)
+    for i in range(3):
+        N[:, 3 * i:3 * i + 3, 3 * i:3 * i + 3] = 0
+    assert np.linalg.norm(project_consistent_essential(N) - M) < np.linalg.norm(project_paired(N, 3) - M)
+
+
+def test_triangle_norms_give_the_baselines_whatever_the_block_norms(rng):
+    M, C = calibrated_triplets(rng, 10)
+    M[:, 0:3, 3:6] *= 5.0  # the block norms say nothing
+    M[:, 3:6, 0:3] *= 5.0
+    base = np.stack([np.linalg.norm(C[:, 0] - C[:, 1], axis=1), np.linalg.norm(C[:, 0] - C[:, 2], axis=1),
+                     np.linalg.norm(C[:, 1] - C[:, 2], axis=1)], axis=1)
+    got = triangle_norms(M)
+    assert np.allclose(got / got[:, :1], base / base[:, :1], rtol=1e-10)
+
+
 @pytest.mark.parametrize("layout,calibrated,method,rank", CASES)
 def test_exact_tensors_are_a_fixed_point(layout, calibrated, method, rank):
     B, tri = blocks_and_triplets(layout, calibrated, 0.0)
     res = average(B, tri, method)
     assert res.converged and res.iterations <= 10
     assert np.abs(res.Y.blocks - B.blocks).max() < 1e-9
+
+
+@pytest.mark.parametrize("layout", ["random", "line"])
+def test_exact_essential_matrices_are_a_fixed_point_of_eq8(layout):
+    B, tri = blocks_and_triplets(layout, True, 0.0)
+    res = average(B, tri, "gesfm", AveragingOptions(essential_constraints="eq8"),
+                  collinear=np.full(len(tri), layout == "line"))
+    assert res.converged and res.iterations <= 10 and res.essential_constraints == "eq8"
+    y, b = res.Y.blocks.reshape(-1, 9), B.blocks.reshape(-1, 9)  # each block scaled to its baseline
+    cos = np.abs(np.sum(y * b, 1)) / np.linalg.norm(y, axis=1) / np.linalg.norm(b, axis=1)
+    assert 1 - cos.min() < 1e-12
+    assert res.triplet_residual.max() < 1e-9
+
+
+def test_eq8_averaging_gives_block_norms_in_proportion_to_the_baselines():
+    s = make_scene(SceneOptions(layout="random", n_cameras=8, n_points=640, seed=0))
+    B, tri = blocks_and_triplets("random", True, 0.0)
+    res = average(B, tri, "gesfm", AveragingOptions(essential_constraints="eq8"))
+    base = np.linalg.norm(s.C[B.pairs[:, 0]] - s.C[B.pairs[:, 1]], axis=1)
+    used = np.unique(B.triplet_pair_index(tri))
+    ratio = np.linalg.norm(res.Y.blocks[used], axis=(1, 2)) / base[used]
+    assert ratio.std() / ratio.mean() < 1e-6
+    spectral = average(B, tri, "gesfm")
+    assert np.allclose(np.linalg.norm(spectral.Y.blocks, axis=(1, 2)), 1.0)
 
 
 @pytest.mark.parametrize("layout,calibrated,method,rank", CASES)
