@@ -40,6 +40,7 @@ from core.solver import VIRTUAL_CAMERAS
 
 from . import project as projects
 from . import style
+from .dialogs.output_folder import choose_output_folder
 from .icons import qicon
 from .log_panel import LogPanel
 from .progress_panel import ProgressPanel, format_seconds
@@ -597,7 +598,7 @@ class MainWindow(QMainWindow):
 
     def save_project_as(self, folder: str | Path | None = None) -> bool:
         if folder is None:
-            folder = QFileDialog.getExistingDirectory(self, "Save project in folder (new or empty)", str(Path.home()))
+            folder = self._ask_output_folder("Save project in folder (new or empty)")
             if not folder:
                 return False
         folder = Path(folder)
@@ -647,6 +648,11 @@ class MainWindow(QMainWindow):
         return True
 
     # ------------------------------------------------------------------ export
+    def _ask_output_folder(self, title: str) -> Path | None:
+        """A folder to write into, new or existing, starting beside the input."""
+        start = self.project_dir or (self.input_path.parent if self.input_path else None)
+        return choose_output_folder(self, title, start)
+
     def _need_result(self) -> bool:
         if self.result is None:
             self.error("Nothing to export", "Run the pipeline first.")
@@ -656,7 +662,7 @@ class MainWindow(QMainWindow):
     def export_colmap(self, folder=None):
         if not self._need_result():
             return False
-        folder = folder or QFileDialog.getExistingDirectory(self, "Export COLMAP model into (new or empty) folder")
+        folder = folder or self._ask_output_folder("Export COLMAP model into (new or empty) folder")
         if not folder:
             return False
         from .export import export_colmap
@@ -676,7 +682,7 @@ class MainWindow(QMainWindow):
     def export_all(self, folder=None):
         if not self._need_result():
             return False
-        folder = folder or QFileDialog.getExistingDirectory(self, "Export full output into (new or empty) folder")
+        folder = folder or self._ask_output_folder("Export full output into (new or empty) folder")
         if not folder:
             return False
         from .export import export_all
@@ -696,7 +702,7 @@ class MainWindow(QMainWindow):
         return True
 
     def export_pngs(self, folder=None) -> list[Path]:
-        folder = folder or QFileDialog.getExistingDirectory(self, "Save PNGs of the views into folder")
+        folder = folder or self._ask_output_folder("Save PNGs of the views into folder")
         if not folder:
             return []
         folder = Path(folder)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import pickle
 import time
+from pathlib import Path
 from dataclasses import replace
 
 import pytest
@@ -105,18 +106,66 @@ def test_menu_actions_reach_their_dialogs(finished, tmp_path):
     w = finished
     saved = (w.project_dir, w.work_dir)
     out = tmp_path / "menu-png"
-    with mock.patch.object(QFileDialog, "getExistingDirectory", return_value=str(out)):
+    with mock.patch("app.main_window.choose_output_folder", return_value=out):
         w.act_export_png.trigger()
     assert sorted(p.name for p in out.iterdir()) == ["cover.png", "graph.png", "scene.png", "window.png"]
-    proj = tmp_path / "menu-project"
-    with mock.patch.object(QFileDialog, "getExistingDirectory", return_value=str(proj)):
-        w.act_save_as.trigger()
-    assert projects.is_project(proj) and w.project_dir == proj.resolve()
     with mock.patch.object(QFileDialog, "getSaveFileName", return_value=(str(tmp_path / "menu.ply"), "")):
         w.act_export_ply.trigger()
     assert (tmp_path / "menu.ply").stat().st_size > 1000
-    with mock.patch.object(QFileDialog, "getExistingDirectory", return_value=""):  # cancelled dialogs do nothing
+    with (mock.patch("app.main_window.choose_output_folder", return_value=None),  # cancelled dialogs do nothing
+          mock.patch.object(QFileDialog, "getExistingDirectory", return_value="")):
         w.act_export_colmap.trigger()
         w.act_open_folder.trigger()
     assert w.input_path == finished.input_path and not w.message_boxes
     w.project_dir, w.work_dir = saved  # the shared window goes back to its session folder
+
+
+def test_save_as_and_exports_take_a_folder_that_does_not_exist_yet(finished, tmp_path, qtbot):
+    """Issue 18 item 2: typing a new folder (two levels deep) in the dialog saves there; nothing is made on cancel."""
+    from PySide6.QtCore import QTimer
+    from PySide6.QtWidgets import QApplication, QLineEdit
+
+    from app.dialogs.output_folder import OutputFolderDialog
+
+    w = finished
+    saved = (w.project_dir, w.work_dir)
+    w.project_dir = tmp_path
+
+    def answer(text, accept=True):
+        def act():
+            d = QApplication.activeModalWidget()
+            assert isinstance(d, OutputFolderDialog)
+            d.findChild(QLineEdit, "fileNameEdit").setText(text)
+            assert d._button.isEnabled()  # Qt's own dialog greys it out for a name it does not know
+            d.accept() if accept else d.reject()
+        QTimer.singleShot(50, act)
+
+    answer("new/project")
+    assert w.save_project_as()
+    assert projects.is_project(tmp_path / "new" / "project")
+    w.project_dir = tmp_path
+    answer(str(tmp_path / "colmap" / "model"))
+    assert w.export_colmap()
+    assert (tmp_path / "colmap" / "model" / "images.bin").exists()
+    answer("never", accept=False)
+    assert not w.export_all() and not (tmp_path / "never").exists()
+    w.project_dir, w.work_dir = saved
+
+
+def test_output_folder_dialog_opens_a_typed_folder_that_ends_in_a_separator(themed_app, tmp_path):
+    from PySide6.QtWidgets import QLineEdit
+
+    from app.dialogs.output_folder import OutputFolderDialog
+
+    (tmp_path / "inside").mkdir()
+    (tmp_path / "a.txt").write_text("x")
+    d = OutputFolderDialog(None, "test", tmp_path)
+    edit = d.findChild(QLineEdit, "fileNameEdit")
+    edit.setText("inside/")
+    d.accept()
+    assert d.result() == 0 and d.chosen is None and Path(d.directory().absolutePath()) == tmp_path / "inside"
+    edit.setText(str(tmp_path / "a.txt"))  # a file is not a folder
+    assert not d._button.isEnabled()
+    edit.setText("")  # nothing typed: the folder shown
+    d.accept()
+    assert d.chosen == tmp_path / "inside"
