@@ -143,6 +143,38 @@ class SceneOptions:
     hide_far_points: bool = True
 
 
+def frame(must: np.ndarray, bulk: np.ndarray, view: np.ndarray, up: np.ndarray, view_angle_deg: float,
+          aspect: float, margin: float = 0.06, bulk_quantile: float = 0.03) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A perspective camera (position, focal point, view up) looking along `view` that shows every point of `must`
+    and the bulk of `bulk` (all but `bulk_quantile` at each edge of the picture), with `margin` of the picture free.
+
+    The focal point centres their extent across the view; the distance is the
+    least at which each point lies inside the frustum, solved point by point:
+    |x| <= (D + z) tan(half angle) for a point x across and z along the view.
+    """
+    view = view / np.linalg.norm(view)
+    up = up - view * (up @ view)
+    up = up / np.linalg.norm(up)
+    right = np.cross(view, up)
+    origin = must.mean(axis=0)
+    axes = np.stack([right, up, view])
+    m = (must - origin) @ axes.T
+    b = (bulk - origin) @ axes.T
+    if len(b):  # the bulk: inside the quantiles on both axes across the view
+        lo, hi = np.quantile(b[:, :2], bulk_quantile, axis=0), np.quantile(b[:, :2], 1 - bulk_quantile, axis=0)
+        b = b[np.all((b[:, :2] >= lo) & (b[:, :2] <= hi), axis=1)]
+    q = np.vstack([m, b])
+    mid = 0.5 * (q[:, :2].min(axis=0) + q[:, :2].max(axis=0))
+    q[:, :2] -= mid
+    ty = np.tan(np.radians(view_angle_deg) / 2) * (1 - margin)
+    tx = ty * aspect
+    extent = max(float(np.abs(q).max()), 1e-9)
+    dist = max(float(np.max(np.abs(q[:, 0]) / tx - q[:, 2])), float(np.max(np.abs(q[:, 1]) / ty - q[:, 2])),
+               float(np.max(-q[:, 2])) + 0.05 * extent, 1e-9)
+    focal = origin + mid[0] * right + mid[1] * up
+    return focal - dist * view, focal, up
+
+
 class SceneBuilder:
     """Draws a SceneData on a pyvista plotter and updates the highlight on selection."""
 
@@ -283,17 +315,15 @@ class SceneBuilder:
             eye = centre - 0.35 * ext * fwd + 0.9 * ext * up + 1.0 * ext * side
         else:  # a tall view: from behind and above, the path runs up the picture
             eye = centre - 0.9 * ext * fwd + 1.1 * ext * up + 0.25 * ext * side
-        p.camera_position = [tuple(eye), tuple(centre), tuple(up)]
-        # frame the cameras and the bulk of the points (not the bounding sphere of every stray point)
-        pts = c
-        if len(d.points):
-            keep = d.near_points()
-            if keep.any():
-                pts = np.vstack([c, d.points[keep]])
-        lo = np.minimum(np.percentile(pts, 3, axis=0), c.min(axis=0))
-        hi = np.maximum(np.percentile(pts, 97, axis=0), c.max(axis=0))
-        p.reset_camera(bounds=[lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]])
-        p.camera.zoom(1.3)
+        # every camera (and virtual camera shown) and the bulk of the near points, not every stray point
+        must = c if not (self.options.show_virtual and len(d.virtual_C)) else np.vstack([c, d.virtual_C])
+        bulk = d.points[d.near_points()] if len(d.points) else np.zeros((0, 3))
+        cam = p.camera
+        position, focal, view_up = frame(must, bulk, centre - eye, up, cam.GetViewAngle(), w / max(h, 1))
+        cam.SetFocalPoint(*focal)
+        cam.SetPosition(*position)
+        cam.SetViewUp(*view_up)
+        p.renderer.ResetCameraClippingRange()
         p.render()
 
     # ------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from PySide6.QtCore import QPoint, Qt
 
@@ -78,3 +79,27 @@ def test_clicking_empty_space_clears_and_selection_does_not_loop(finished, qtbot
     qtbot.mouseClick(gv.canvas.viewport(), Qt.LeftButton, pos=QPoint(3, 3))
     assert w.selection.camera is None and n == [1]
     assert all(node.state == "" for node in gv.nodes.values())
+
+
+@pytest.mark.parametrize("size", [(1600, 1000), (1280, 800), (900, 1000)])
+def test_reset_view_frames_every_camera_and_virtual_camera(finished, size):
+    """Issue 18 item 3: after Reset view every camera and virtual camera lies inside the 3D view, which it fills."""
+    w = finished
+    old = w.size()
+    w.resize(*size)
+    wait_until(lambda: False, 0.3)
+    sv = w.scene_view
+    sv.reset_view()
+    widget = sv.plotter.interactor
+    width, height = widget.width(), widget.height()
+    ids, xy, vnodes, vxy = sv.builder.display_positions(width, height)
+    assert len(ids) == sv.n_cameras > 0 and len(vnodes) > 0  # the sample run builds virtual cameras
+    every = np.vstack([xy, vxy])
+    assert np.isfinite(every).all()
+    assert (every[:, 0] >= 0).all() and (every[:, 0] <= width).all(), (every[:, 0].min(), every[:, 0].max(), width)
+    assert (every[:, 1] >= 0).all() and (every[:, 1] <= height).all(), (every[:, 1].min(), every[:, 1].max(), height)
+    span = every.max(axis=0) - every.min(axis=0)
+    assert span[0] > 0.5 * width or span[1] > 0.5 * height  # framed, not lost in the distance
+    w.resize(old)
+    wait_until(lambda: False, 0.3)
+    sv.reset_view()
