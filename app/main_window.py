@@ -44,6 +44,7 @@ from .dialogs.output_folder import choose_output_folder
 from .icons import qicon
 from .log_panel import LogPanel
 from .progress_panel import ProgressPanel, format_seconds
+from .screen import fit_to_screen
 from .selection import Selection
 from .settings_panel import SettingsPanel
 from .staging import LABELS, first_stage_to_run
@@ -69,7 +70,7 @@ class MainWindow(QMainWindow):
         self.setWindowTitle("Linea")
         self.setWindowIcon(qicon("app"))
         self.setAcceptDrops(True)
-        self.resize(1600, 1000)
+        fit_to_screen(self, 1600, 1000)
 
         self.selection = Selection(self)
         self.input_path: Path | None = None
@@ -760,6 +761,18 @@ class MainWindow(QMainWindow):
             e.acceptProposedAction()
             QTimer.singleShot(0, lambda: self.open_path(paths[0]))
 
+    def showEvent(self, e):
+        """On first show, widen the settings where the window has room, so long method names read in full."""
+        super().showEvent(e)
+        if not getattr(self, "_docks_sized", False):
+            self._docks_sized = True
+            QTimer.singleShot(0, self._widen_settings)  # once polished: the style sheet sets the minimum widths
+
+    def _widen_settings(self):
+        spare = self.width() - self.minimumSizeHint().width()
+        if spare > 0:
+            self.resizeDocks([self.settings_dock], [self.settings_dock.width() + min(spare, 40)], Qt.Horizontal)
+
     def closeEvent(self, e):
         for t in [self.thread, *self.zombies]:
             if t is not None:
@@ -795,7 +808,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--screenshot-views", metavar="DIR", help="save window.png, graph.png, cover.png and scene.png here")
     p.add_argument("--triplet", type=int, help="triplet for --screenshot-inspector (default: the first collinear one with a virtual camera)")
     p.add_argument("--select", type=int, metavar="CAMERA", help="select this camera before the screenshots")
-    p.add_argument("--size", default="1600x1000", help="window size WxH (default 1600x1000)")
+    p.add_argument("--size", help="window size WxH (default 1600x1000, or less to fit the screen)")
     p.add_argument("--save-project", metavar="DIR", help="save the project here after the run")
     g = p.add_argument_group("settings (default: core's defaults, as in linea reconstruct)")
     g.add_argument("--method", choices=["auto", "vc", "r4", "gpsfm", "gesfm"])
@@ -921,8 +934,9 @@ def launch(argv: list[str] | None = None) -> int:
     headless = bool(a.exit)
     w = MainWindow(headless=headless, ba_in_subprocess=not a.in_process_ba)
     try:
-        width, height = (int(x) for x in a.size.lower().split("x"))
-        w.resize(width, height)
+        if a.size:
+            width, height = (int(x) for x in a.size.lower().split("x"))
+            w.resize(width, height)
     except ValueError:
         print(f"linea: --size must be WxH, not {a.size}", file=sys.stderr)
         return EXIT_INPUT

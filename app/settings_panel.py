@@ -174,7 +174,7 @@ class SettingsPanel(QWidget):
         lay.addWidget(form("Matching", [("Pairing", self.pairing), ("Overlap", self.overlap),
                                         ("Min. inliers", self.min_inliers), ("Threads", self.threads)]))
         lay.addWidget(form("Collinearity", [("Angle |cos| ≥", angle_row), ("Epipole ratio <", self.epipole),
-                                            ("Max. triplet error", self.max_error)]))
+                                            ("Triplet error ≤", self.max_error)]))
         lay.addWidget(form("Refinement", [(None, self.ba), ("Seed", self.seed)]))
         lay.addWidget(reset)
         lay.addStretch(1)
@@ -185,9 +185,13 @@ class SettingsPanel(QWidget):
         outer = QVBoxLayout(self)
         outer.setContentsMargins(0, 0, 0, 0)
         outer.addWidget(scroll)
+        self._scroll = scroll
 
         for w in (self.method, self.virtual, self.calibration, self.pairing):
             w.currentIndexChanged.connect(self._edited)
+            w.setMinimumContentsLength(8)  # they fill the column; the panel need not be as wide as the longest item
+            w.setSizeAdjustPolicy(QComboBox.SizeAdjustPolicy.AdjustToMinimumContentsLengthWithIcon)
+            w.setMinimumWidth(w.sizeHint().width())  # Qt's minimum size hint ignores that policy
         for w in (self.overlap, self.threads, self.min_inliers, self.seed):
             w.valueChanged.connect(self._edited)
         for w in (self.focal, self.angle, self.epipole, self.max_error):
@@ -197,6 +201,14 @@ class SettingsPanel(QWidget):
         self.set_options(d)
 
     # ------------------------------------------------------------------
+
+    def showEvent(self, e):
+        """Wide enough for the controls and the scroll bar beside them, which would otherwise cover their right
+        edge; measured once shown, when the style sheet has set the controls' padding."""
+        super().showEvent(e)
+        scroll = self._scroll
+        scroll.setMinimumWidth(scroll.widget().minimumSizeHint().width() + scroll.verticalScrollBar().sizeHint().width()
+                               + 2 * scroll.frameWidth())
     def widgets(self) -> list[QWidget]:
         """Every input widget (the tests check each has a tooltip)."""
         return [self.method, self.virtual, self.calibration, self.calib_file, self.calib_browse, self.focal, self.pairing,

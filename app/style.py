@@ -85,7 +85,7 @@ QLabel#viewSubtitle, QLabel#muted {{ color: {MUTED}; }}
 QLabel#stageName {{ font-weight: 600; }}
 QLabel#dropHint {{ color: {MUTED}; font-size: 12pt; }}
 QCheckBox::indicator {{ width: 15px; height: 15px; }}
-QPushButton#chip {{ padding: 2px 9px; border-radius: 10px; font-size: 9pt; }}
+QPushButton#chip {{ padding: 2px 7px; border-radius: 10px; font-size: 9pt; }}
 QTabBar::tab {{ background: {PANEL}; padding: 5px 12px; border: none; color: {MUTED}; }}
 QTabBar::tab:selected {{ color: {TEXT}; border-bottom: 2px solid {ACCENT}; }}
 QTabWidget::pane {{ border: none; }}

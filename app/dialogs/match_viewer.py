@@ -14,6 +14,7 @@ from PySide6.QtWidgets import QCheckBox, QDialog, QHBoxLayout, QLabel, QPushButt
 
 from .. import inspect_data, style
 from ..icons import qicon
+from ..screen import fit_to_screen
 from .image_canvas import ImageCanvas, image_path, load_image
 
 
@@ -21,7 +22,7 @@ class MatchViewer(QDialog):
     def __init__(self, parent=None):
         super().__init__(parent)
         self.setWindowTitle("Matches")
-        self.resize(1100, 780)
+        fit_to_screen(self, 1100, 780)
         self.canvas = ImageCanvas()
         self.show_inliers = QCheckBox("Inliers", checked=True)
         self.show_inliers.setToolTip("Matches that passed the two-view geometry test (RANSAC on F or E)")

@@ -23,6 +23,7 @@ from PySide6.QtWidgets import (QCheckBox, QDialog, QGraphicsItem, QHBoxLayout, Q
 
 from .. import inspect_data, style
 from ..icons import qicon
+from ..screen import fit_to_screen
 from ..views.graph_view import short_name
 from .image_canvas import ImageCanvas, clip_line, image_path, load_image
 
@@ -89,7 +90,7 @@ class TripletInspector(QDialog):
     def __init__(self, parent=None):
         super().__init__(parent)
         self.setWindowTitle("Triplet inspector")
-        self.resize(1280, 860)
+        fit_to_screen(self, 1280, 860)
         self.canvas = ImageCanvas()
         self.show_epipoles = QCheckBox("Epipoles", checked=True)
         self.show_epipoles.setToolTip("In each image, the epipoles of the other two cameras (where their centres project)")

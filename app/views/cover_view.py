@@ -40,6 +40,7 @@ class CoverView(QWidget):
                                     "(consecutive triplets on the bottom row). Spring: a force layout of the cover graph.")
         self.layout_mode.currentIndexChanged.connect(lambda _: self._rebuild())
         self.show_dropped = QPushButton("Dropped")
+        self.show_dropped.setObjectName("chip")  # a toggle like the 3D view's layers, and as compact
         self.show_dropped.setCheckable(True)
         self.show_dropped.setChecked(True)
         self.show_dropped.setToolTip("Also show the triplets that were considered but left out of the cover (faded)")

@@ -61,6 +61,7 @@ class ViewPanel(QFrame):
         self.subtitle = QLabel("")
         self.subtitle.setObjectName("viewSubtitle")
         self.subtitle.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
+        self.subtitle.setWordWrap(True)  # a narrow view (three side by side at 1280 px) wraps its summary, not cuts it
         self.max_button = QToolButton()
         self.max_button.setCheckable(True)
         self.max_button.setIcon(qicon("maximise"))
@@ -69,6 +70,7 @@ class ViewPanel(QFrame):
         self.max_button.toggled.connect(self._toggled)
         top = QHBoxLayout()
         top.setContentsMargins(0, 0, 0, 0)
+        top.setSpacing(3)
         top.addWidget(self.title)
         top.addStretch(1)
         for t in tools:
@@ -90,8 +92,9 @@ class ViewPanel(QFrame):
         self.header = header
         for t in tools:  # compact header tools, so three views fit side by side on a laptop screen
             if hasattr(t, "setMinimumContentsLength"):
-                t.setMinimumContentsLength(6)
+                t.setMinimumContentsLength(5)
                 t.setSizeAdjustPolicy(t.SizeAdjustPolicy.AdjustToMinimumContentsLengthWithIcon)
+                t.setMinimumWidth(t.sizeHint().width())  # Qt's minimum size hint ignores that policy
         header.mouseDoubleClickEvent = lambda e: self.max_button.toggle()
 
     def _toggled(self, on: bool):

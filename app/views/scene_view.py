@@ -54,7 +54,7 @@ class SceneView(QWidget):
                                 ("cameras", "Cameras", "Show the camera frusta, coloured by role"),
                                 ("path", "Path", "Show the camera path: the centres joined in image order"),
                                 ("virtual", "Virtual", "Show the virtual cameras (violet octahedra)"),
-                                ("far", "Far points", "Also show far points (near the focus of expansion of a "
+                                ("far", "Far", "Also show far points (near the focus of expansion of a "
                                                       "forward-moving camera, points can be triangulated very far away)")):
             b = QPushButton(label, checkable=True, checked=key != "far")
             b.setToolTip(tip)
@@ -79,6 +79,7 @@ class SceneView(QWidget):
             lab.setToolTip(slider.toolTip())
             grid.addWidget(lab, 1, 2 * col)
             grid.addWidget(slider, 1, 2 * col + 1)
+            slider.setMinimumWidth(40)
             grid.setColumnStretch(2 * col + 1, 1)
         inner = QVBoxLayout(body)
         inner.setContentsMargins(0, 0, 0, 0)

@@ -14,7 +14,7 @@ import threading
 import numpy as np
 import pytest
 
-from app_helpers import REPO, pixel_std
+from app_helpers import REPO, pixel_std, wait_until
 
 pytestmark = pytest.mark.gui
 
@@ -148,3 +148,32 @@ def test_timings_are_reported(finished):
     t = finished.result.timings
     assert all(np.isfinite(t[k]) for k in ("features", "matching", "cover", "averaging", "recovery",
                                            "bundle_adjustment", "total"))
+
+
+def test_window_fits_a_1280x800_screen(finished):
+    """Issue 18 item 5: at 1280x800 nothing is cut: the window fits, the settings are not under their scroll bar,
+    view summaries wrap instead of being cut, and windows open within the screen."""
+    from PySide6.QtWidgets import QScrollArea, QWidget
+
+    from app.screen import SHRINK, fit_to_screen
+
+    w = finished
+    old = w.size()
+    assert w.minimumSizeHint().width() <= int(1280 * SHRINK) and w.minimumSizeHint().height() <= int(800 * SHRINK)
+    w.resize(int(1280 * SHRINK), int(800 * SHRINK))
+    wait_until(lambda: False, 0.3)
+    scroll = w.settings.findChild(QScrollArea)
+    bar = scroll.verticalScrollBar()
+    assert bar.isVisible()  # the settings are taller than the window: the case that covered them
+    assert scroll.widget().width() + bar.width() <= scroll.width()
+    assert scroll.widget().width() >= scroll.widget().minimumSizeHint().width()
+    for v in w.views.values():
+        label = v.panel.subtitle
+        assert label.wordWrap() and label.heightForWidth(label.width()) <= label.height() + 1, label.text()
+    screen = w.screen().availableGeometry()
+    probe = QWidget()
+    assert fit_to_screen(probe, 10 * screen.width(), 10 * screen.height()) == (int(screen.width() * SHRINK),
+                                                                                int(screen.height() * SHRINK))
+    assert fit_to_screen(probe, 300, 200) == (300, 200)
+    w.resize(old)
+    wait_until(lambda: False, 0.3)
