@@ -76,8 +76,9 @@ def builds_virtual_cameras(options: SolverOptions, calibrated: bool) -> bool:
     holds one, and the re-solve from tracks decides the result. `linea
     benchmark ablation` measured the same errors with and without them on
     the synthetic line, KITTI and mixed scenes (3 seeds) and on KITTI 06, in
-    2 to 2.5 times the time. Everywhere else (uncalibrated input, the paper's
-    chain alone) they are built, as the paper does.
+    1.9 to 2.8 times the time (README, "Ablation"). Everywhere else
+    (uncalibrated input, the paper's chain alone) they are built, as the
+    paper does.
     """
     if options.virtual_cameras != "auto":
         return options.virtual_cameras == "on"

@@ -28,7 +28,7 @@ from ..frontend.run import FrontendOptions
 from ..graph.tracks import build_tracks
 from ..pipeline import Inputs, PipelineOptions, load_input
 from ..solver import REFINE_STEPS
-from .common import linea_on_graph, markdown_table, median, plot, write_json
+from .common import linea_on_graph, markdown_table, median, plot_panels, write_json
 from .kitti import PAPER_06, read_snippet, subsequence_input, subsequences
 from .synthetic import prepare
 
@@ -165,14 +165,22 @@ def _kitti(a, report, ba: bool) -> None:
 
 
 def _plot(out: Path, rows: list[dict]) -> None:
-    """Before-BA position error against the refinement steps, one line per method and input."""
-    series = {}
+    """Before-BA position error against the refinement steps: one panel per input, one line per configuration."""
+    panels = {}
     for name in dict.fromkeys(r["input"] for r in rows):
+        series = {}
         for label in CALIBRATED:
             ys = [next((r.get("position_error_before_ba", np.nan) for r in rows
                         if r["input"] == name and r["configuration"] == f"{label}, refine {s}"), np.nan)
                   for s in REFINE_STEPS]
-            series[f"{name}: {label}"] = (list(range(len(REFINE_STEPS))), ys)
-    if series:
-        plot(out / "ablation.png", series, "refinement (each step adds to the one before)", "position error before BA (m)",
-             "What each stage adds (calibrated)", logy=True, xticks=list(REFINE_STEPS))
+            if np.isfinite(ys).any():
+                series[label] = (list(range(len(REFINE_STEPS))), ys)
+        panels[name] = series
+    title = "What each stage adds (calibrated)"
+    heads = {name.split(", ")[0] for name in panels}
+    if len(heads) == 1 and all(", " in name for name in panels):  # "KITTI x, 5 frames", ...: x goes in the title
+        title = f"{title}: {heads.pop()}"
+        panels = {name.split(", ", 1)[1]: series for name, series in panels.items()}
+    if panels:
+        plot_panels(out / "ablation.png", panels, "refinement (each adds to the one before)",
+                    "position error before BA (m)", title, logy=True, xticks=list(REFINE_STEPS))

@@ -112,6 +112,12 @@ def peer_row(result, truth=None) -> dict:
 def plot(path: Path, series: dict, xlabel: str, ylabel: str, title: str, loglog: bool = False,
          logy: bool = False, xticks: list[str] | None = None) -> bool:
     """A line plot of {label: (x, y)}; False when matplotlib is missing (an optional extra)."""
+    return plot_panels(path, {title: series}, xlabel, ylabel, title, loglog, logy, xticks)
+
+
+def plot_panels(path: Path, panels: dict, xlabel: str, ylabel: str, title: str, loglog: bool = False,
+                logy: bool = False, xticks: list[str] | None = None) -> bool:
+    """Line plots side by side, {panel title: {label: (x, y)}}, on one y axis; a label has one colour in all."""
     try:
         import matplotlib
 
@@ -119,24 +125,34 @@ def plot(path: Path, series: dict, xlabel: str, ylabel: str, title: str, loglog:
         import matplotlib.pyplot as plt
     except ImportError:
         return False
-    crowded = len(series) > 6  # then the legend goes beside the axes, not over the lines
-    fig, ax = plt.subplots(figsize=(10, 4.5) if crowded else (6, 4), dpi=120)
-    for label, (x, y) in series.items():
-        ax.plot(x, y, "o-", label=label)
-    if loglog:
-        ax.set_xscale("log")
-    if loglog or logy:
-        ax.set_yscale("log")
-    if xticks is not None:
-        ax.set_xticks(range(len(xticks)), xticks)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(True, which="both", alpha=0.3)
+    labels = list(dict.fromkeys(label for series in panels.values() for label in series))
+    cmap = plt.get_cmap("tab10" if len(labels) <= 10 else "tab20")
+    colour = {label: cmap(k % cmap.N) for k, label in enumerate(labels)}
+    crowded = len(labels) > 6  # then the legend goes beside the axes, not over the lines
+    n = len(panels)
+    width = (6 if n == 1 else 3.6 * n) + (3 if crowded else 0)
+    fig, axes = plt.subplots(1, n, figsize=(width, 4.5 if crowded else 4), dpi=120, sharey=True, squeeze=False)
+    for ax, (name, series) in zip(axes[0], panels.items()):
+        for label, (x, y) in series.items():
+            ax.plot(x, y, "o-", label=label, color=colour[label])
+        if loglog:
+            ax.set_xscale("log")
+        if loglog or logy:
+            ax.set_yscale("log")
+        if xticks is not None:
+            ax.set_xticks(range(len(xticks)), xticks)
+        ax.set_xlabel(xlabel)
+        ax.set_title(name if n > 1 else title)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0, 0].set_ylabel(ylabel)
+    if n > 1:
+        fig.suptitle(title)
+    handles = [plt.Line2D([], [], marker="o", color=colour[label], label=label) for label in labels]
     if crowded:
-        ax.legend(fontsize="x-small", loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0)
+        axes[0, -1].legend(handles=handles, fontsize="x-small", loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                           borderaxespad=0)
     else:
-        ax.legend(fontsize="small")
+        axes[0, -1].legend(handles=handles, fontsize="small")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
