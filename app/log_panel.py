@@ -102,8 +102,12 @@ class LogPanel(QWidget):
 
     def clear(self) -> None:
         self.lines.clear()
-        self.n_warnings = self.n_errors = 0
         self.text.clear()
+        self.reset_counts()
+
+    def reset_counts(self) -> None:
+        """Count warnings and errors from now on (a new input), keeping the lines."""
+        self.n_warnings = self.n_errors = 0
         self._update_counts()
 
     def install(self, handler: QtLogHandler | None = None) -> QtLogHandler:

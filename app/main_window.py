@@ -254,9 +254,16 @@ class MainWindow(QMainWindow):
         tb.addAction(self.act_sample)
 
     # ------------------------------------------------------------------ messages
-    def show_message(self, title: str, text: str, icon=QMessageBox.Critical) -> QMessageBox | None:
-        """A window-modal message box that does not block the event loop (or stderr when headless)."""
-        log.log(logging.ERROR if icon == QMessageBox.Critical else logging.WARNING, "%s: %s", title, text)
+    def show_message(self, title: str, text: str, icon=QMessageBox.Critical,
+                     already_logged: bool = False) -> QMessageBox | None:
+        """A window-modal message box that does not block the event loop (or stderr when headless).
+
+        Its text goes to the log too, at the level of its icon (an information box such as About
+        at debug level), unless the log has it already (a run's failure, logged by its worker).
+        """
+        if not already_logged:
+            level = {QMessageBox.Critical: logging.ERROR, QMessageBox.Warning: logging.WARNING}.get(icon, logging.DEBUG)
+            log.log(level, "%s: %s", title, text)
         if self.headless:
             print(f"linea: {title}: {text}", file=sys.stderr)
             return None
@@ -268,9 +275,9 @@ class MainWindow(QMainWindow):
         box.open()
         return box
 
-    def error(self, title: str, text: str) -> None:
+    def error(self, title: str, text: str, already_logged: bool = False) -> None:
         self.last_error = (title, text)
-        self.show_message(title, text, QMessageBox.Critical)
+        self.show_message(title, text, QMessageBox.Critical, already_logged)
 
     # ------------------------------------------------------------------ opening
     def choose_folder(self):
@@ -353,6 +360,8 @@ class MainWindow(QMainWindow):
             self._show_result(None)
         self.graph_view.canvas.set_placeholder(f"Viewing graph\n\n{path.name} is open: press Run.")
         self.progress_panel.reset()
+        self.log_panel.reset_counts()  # the counter is for the input that is open; its lines stay in the log
+        self.stage_label.setText("Ready")
         self._set_running(False)
         self._update_title()
 
@@ -467,8 +476,8 @@ class MainWindow(QMainWindow):
         self._end_run("failed")
         title = {"input": "Cannot read the input", "reconstruction": "Cannot reconstruct"}.get(kind, "Internal error")
         if kind == "internal":
-            message += "\n\nThe log panel has the details. The last result is unchanged."
-        self.error(title, message)
+            message += "\n\nThe log panel has the details." + (" The last result is unchanged." if self.result else "")
+        self.error(title, message, already_logged=True)  # the worker logged it
 
     def _on_cancelled(self):
         if self._is_current():  # cancelled from inside (rare: the flag was set elsewhere)
@@ -493,8 +502,9 @@ class MainWindow(QMainWindow):
         self._set_running(False)
         self.run_outcome = outcome
         total = time.perf_counter() - getattr(self, "_run_t0", time.perf_counter())
-        self.stage_label.setText({"done": f"Done in {format_seconds(total)}", "cancelled": "Cancelled — the last result is unchanged",
-                                  "failed": "Failed — the last result is unchanged"}[outcome])
+        kept = " — the last result is unchanged" if self.result is not None else ""
+        self.stage_label.setText({"done": f"Done in {format_seconds(total)}", "cancelled": f"Cancelled{kept}",
+                                  "failed": f"Failed{kept}"}[outcome])
         self.run_finished.emit(outcome)
 
     def _set_running(self, running: bool):
@@ -633,6 +643,8 @@ class MainWindow(QMainWindow):
             self.error("Cannot open the project", str(e))
             return False
         self.settings.set_options(p.options)
+        self.log_panel.reset_counts()
+        self.stage_label.setText("Ready")
         self.input_path = p.input_path
         self.project_dir = self.work_dir = p.folder.resolve()
         self._show_result(p.result)

@@ -152,6 +152,9 @@ def test_a_crash_inside_a_stage_is_an_error_dialog_and_the_window_stays_usable(w
     box = _box(window)
     assert box.windowTitle() == "Internal error" and "a bug in the cover stage" in box.text()
     assert "ZeroDivisionError" in window.log_panel.plain_text()
+    # issue 18 item 8: logged once, and no "last result" spoken of where there is none
+    assert sum(level >= 40 and "a bug in the cover stage" in text for level, _, text, _ in window.log_panel.lines) == 1
+    assert "last result" not in box.text() and window.stage_label.text() == "Failed"
     box.done(0)
     monkeypatch.undo()
     assert window.act_run.isEnabled() and not window.is_running()
@@ -182,3 +185,23 @@ def test_with_a_folder_open_the_graph_says_to_press_run(window, sample6):
     assert window.graph_view.canvas.placeholder.endswith("Open an image folder and press Run.")
     assert window.open_path(sample6)
     assert window.graph_view.canvas.placeholder.endswith(f"{sample6.name} is open: press Run.")
+
+
+def test_status_and_warning_count_belong_to_the_input_that_is_open(window, tmp_path, sample6):
+    """Issue 18 item 8: a new folder starts with "Ready" and no warnings counted; About is not a warning."""
+    other = tmp_path / "other"
+    other.mkdir()
+    for f in sorted(sample6.glob("*.png"))[:3]:
+        shutil.copy2(f, other / f.name)
+    assert window.open_path(sample6)
+    window.stage_label.setText("Failed")  # as a failed run leaves it
+    import logging
+    logging.getLogger("core").warning("a warning about the first folder")
+    assert wait_until(lambda: window.log_panel.n_warnings >= 1, 2)
+    assert window.open_path(other)
+    assert window.stage_label.text() == "Ready" and window.log_panel.n_warnings == 0
+    assert "a warning about the first folder" in window.log_panel.plain_text()  # the history stays
+    window.about()
+    assert wait_until(lambda: window.message_boxes, 2)
+    window.message_boxes[-1].done(0)
+    assert window.log_panel.n_warnings == 0 and window.log_panel.n_errors == 0
