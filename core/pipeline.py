@@ -301,7 +301,7 @@ def _database_images(path: Path):
 def make_cover(graph: ViewGraph, options: PipelineOptions, progress=None) -> tuple[str, dict, TripletCover]:
     """Pick the method (auto) and build its triplet cover."""
     method = options.method
-    decision = {"picked": method, "reason": "given with --method"}
+    decision = {"picked": method, "reason": "set by the user, not picked by auto"}
     if method == "auto":
         method, decision = choose_method(graph, options.solver.cover)
     calibrated_path(graph, method)  # fails early when gesfm has no calibration

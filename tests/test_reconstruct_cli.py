@@ -138,9 +138,11 @@ def test_corrupt_images_are_skipped_with_a_warning_that_names_them(tmp_path):
     folder = kitti_frames(tmp_path, range(3))
     (folder / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
     (folder / "empty.jpg").write_bytes(b"")
-    (folder / "notes.txt").write_text("hello")
+    (folder / "photo.heic").write_bytes(b"a format Linea does not read")
+    (folder / "notes.txt").write_text("hello")  # a companion file: no warning (-q shows warnings only)
     p = cli("reconstruct", folder, "--out", tmp_path / "o", "--calibration", data_path(KITTI, "calib.txt"), "--no-ba", "-q")
-    assert "broken.png" in p.stderr and "empty.jpg" in p.stderr and "notes.txt" in p.stderr
+    assert "broken.png" in p.stderr and "empty.jpg" in p.stderr and "photo.heic" in p.stderr
+    assert "notes.txt" not in p.stderr
     assert p.returncode in (0, 3), p.stderr  # 3 frames may or may not be enough to reconstruct
     assert "Traceback" not in p.stderr
 

@@ -69,7 +69,8 @@ class MeasureGauge(QWidget):
         p.setPen(QColor(style.MUTED))
         p.drawText(QRectF(x0, 0, x1 - x0, 16), Qt.AlignLeft, self.label + ("" if self.active else "  (not used: calibrated)"))
         fmt = (lambda v: f"{v:.2f}{self.unit}") if self.unit == "°" else (lambda v: f"{v:.4f}")
-        p.drawText(QRectF(tx - 60, y + 6, 120, 14), Qt.AlignHCenter, "threshold " + fmt(self.threshold))
+        thr = f"{self.threshold:.1f}°" if self.unit == "°" else fmt(self.threshold)  # as the text and Settings say it
+        p.drawText(QRectF(tx - 60, y + 6, 120, 14), Qt.AlignHCenter, "threshold " + thr)
         if math.isfinite(self.value):
             vx = x0 + min(self.value, self.vmax) * scale
             c = QColor(style.ROLE["collinear"] if self.value < self.threshold else style.ROLE["normal"])
@@ -251,7 +252,7 @@ class TripletInspector(QDialog):
         out.append(f"single-triplet averaging error: {err}<br>residual after averaging ‖Y−F̂‖/‖F̂‖: {res}</p>")
         out.append(f"<p><b>3-view correspondence</b><br>{t.n_matches} tracks are seen in all three images.<br>")
         if t.match is not None:
-            kind = "defines the virtual camera" if t.match_is_virtual else "the best by the VC rule (far from the epipoles, smallest epipolar distance)"
+            kind = "defines the virtual camera" if t.match_is_virtual else "the one a virtual camera would be placed at (far from the epipoles, smallest epipolar distance)"
             pts = ", ".join(f"({x:.0f}, {y:.0f})" for x, y in t.match)
             out.append(f"<span style='color:{style.ROLE['selected']}'>◯</span> track {t.match_track}: {pts} — {kind}")
         else:

@@ -93,6 +93,7 @@ def to_pycolmap(model: Model, shared_camera: bool = False):
         p.color = np.asarray(colors[track_id], np.uint8)
         p.track = track
         rec.add_point3D_with_id(track_id + 1, p)
+    rec.update_point_3d_errors()  # each point's mean reprojection error, which COLMAP's tools show; else 0
     return rec
 
 

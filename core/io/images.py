@@ -27,9 +27,17 @@ from ..errors import InputError
 log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
+# pictures in formats Linea does not read: leaving them out is worth a warning; other files
+# (a calibration file, poses, a licence) are companions of the images and only logged
+OTHER_PICTURE_SUFFIXES = (".heic", ".heif", ".avif", ".webp", ".bmp", ".gif", ".jp2", ".exr", ".dng", ".cr2", ".cr3",
+                          ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw")
 MIN_IMAGES = 3
 _ORIENTATION_TAG = 274
 _TRANSPOSED = (5, 6, 7, 8)  # EXIF orientations that swap width and height
+
+
+def _some(names: list[str], k: int = 10) -> str:
+    return ", ".join(names[:k]) + (f" and {len(names) - k} more" if len(names) > k else "")
 
 
 def natural_key(name: str) -> list:
@@ -109,10 +117,14 @@ def list_images(folder: str | Path, min_images: int = MIN_IMAGES) -> ImageSet:
     names, paths, sizes, skipped = [], [], [], []
     seen: dict[bytes, str] = {}
     others = [p.name for p in entries if p.suffix.lower() not in IMAGE_SUFFIXES]
-    if others:
-        shown = ", ".join(others[:10]) + (f" and {len(others) - 10} more" if len(others) > 10 else "")
-        log.warning("%s: skipping %d file(s) that are not JPEG/PNG/TIFF images: %s", folder, len(others), shown)
-        skipped.extend(others)
+    pictures = [n for n in others if Path(n).suffix.lower() in OTHER_PICTURE_SUFFIXES]
+    if pictures:
+        log.warning("%s: skipping %d picture(s) in formats Linea does not read (convert them to JPEG, PNG or "
+                    "TIFF): %s", folder, len(pictures), _some(pictures))
+    if len(others) > len(pictures):
+        log.info("%s: ignoring %d file(s) that are not images: %s", folder, len(others) - len(pictures),
+                 _some([n for n in others if n not in pictures]))
+    skipped.extend(others)
     for p in entries:
         if p.suffix.lower() not in IMAGE_SUFFIXES:
             continue

@@ -97,11 +97,16 @@ def test_progress_panel_eta_and_outcomes(themed_app):
 
 
 def test_log_panel_shows_core_lines_and_highlights_warnings(finished):
+    import logging
+
     text = finished.log_panel.plain_text()
     assert "cover: method vc" in text and "bundle adjustment" in text
-    # core warns that calib.txt is not an image: a highlighted warning line
-    assert finished.log_panel.n_warnings >= 1
-    assert "WARN" in text and "calib.txt" in text
+    assert "--method" not in text  # the GUI's user set the method in Settings, not on a command line
+    assert "calib.txt" in text and "WARN" not in text  # the calibration file beside the images is no warning
+    n = finished.log_panel.n_warnings
+    logging.getLogger("core.test").warning("a warning from core")
+    assert wait_until(lambda: finished.log_panel.n_warnings == n + 1, 2)
+    assert "WARN" in finished.log_panel.plain_text()
 
 
 def test_maximise_each_view(finished, qtbot):

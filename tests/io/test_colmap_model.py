@@ -50,6 +50,19 @@ def test_write_sparse_is_read_by_pycolmap(tmp_path, metric_model):
     assert rec.images[1].name == "img000.png"
 
 
+def test_the_export_stores_each_points_reprojection_error(tmp_path, metric_model):
+    """COLMAP's GUI and model_analyzer show the stored errors: they must be the model's, not 0 (issue 18 item 9)."""
+    rng = np.random.default_rng(0)
+    t = metric_model.tracks
+    noisy = replace(metric_model, tracks=replace(t, xy=t.xy + rng.normal(0, 0.5, t.xy.shape)))
+    write_sparse(noisy, tmp_path / "sparse")
+    rec = pycolmap.Reconstruction(str(tmp_path / "sparse"))
+    stored = np.mean([p.error for p in rec.points3D.values()])
+    per_track = np.bincount(t.track, noisy.reprojection_errors(), t.n_tracks) / np.bincount(t.track, minlength=t.n_tracks)
+    assert stored > 0.3
+    np.testing.assert_allclose(stored, per_track.mean(), rtol=1e-6)
+
+
 @pytest.mark.skipif(shutil.which("colmap") is None, reason="COLMAP command line (Debian colmap 3.8) not installed")
 def test_colmap_3_8_model_analyzer_reads_the_export(tmp_path, metric_model):
     write_sparse(metric_model, tmp_path / "sparse")

@@ -32,7 +32,7 @@ def test_natural_order_mixed_formats_and_case(tmp_path):
 def test_other_and_broken_files_are_skipped_with_a_warning_naming_them(tmp_path, caplog):
     for k in range(3):
         _png(tmp_path / f"ok{k}.png")
-    (tmp_path / "notes.txt").write_text("hello")
+    (tmp_path / "holiday.HEIC").write_bytes(b"not read by Linea")
     (tmp_path / "empty.jpg").write_bytes(b"")
     (tmp_path / "garbage.png").write_bytes(b"\x89PNG not really")
     good = tmp_path / "ok0.png"
@@ -47,8 +47,21 @@ def test_other_and_broken_files_are_skipped_with_a_warning_naming_them(tmp_path,
         s = list_images(tmp_path)
     assert s.names == ("ok0.png", "ok1.png", "ok2.png")
     text = caplog.text
-    for name in ["notes.txt", "empty.jpg", "garbage.png", "truncated.png", "truncated.jpg"]:
+    for name in ["holiday.HEIC", "empty.jpg", "garbage.png", "truncated.png", "truncated.jpg"]:
         assert name in text and name in s.skipped
+
+
+def test_companion_files_are_left_out_without_a_warning(tmp_path, caplog):
+    """A calibration file, poses or a licence beside the images is no cause for a warning (issue 18 item 9)."""
+    for k in range(3):
+        _png(tmp_path / f"ok{k}.png")
+    for name in ("calib.txt", "poses.txt", "LICENSE.md"):
+        (tmp_path / name).write_text("x")
+    with caplog.at_level(logging.INFO):
+        s = list_images(tmp_path)
+    assert s.names == ("ok0.png", "ok1.png", "ok2.png") and set(s.skipped) == {"calib.txt", "poses.txt", "LICENSE.md"}
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert "calib.txt" in caplog.text  # said at info level
 
 
 def test_exact_copies_are_skipped_with_a_warning_naming_the_original(tmp_path, caplog):
