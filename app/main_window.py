@@ -577,6 +577,7 @@ class MainWindow(QMainWindow):
         if self.inspector is None:
             self.inspector = TripletInspector(self)
             self.inspector.camera_selected.connect(lambda i: self.selection.select_camera(i, "inspector"))
+            self.inspector.triplet_selected.connect(lambda k: self.selection.select_triplet(k, "inspector"))
         self.inspector.show_triplet(self.result, k)
         self.inspector.show()
         self.inspector.raise_()

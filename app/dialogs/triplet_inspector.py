@@ -87,6 +87,7 @@ class TripletInspector(QDialog):
     """Non-modal; `show_triplet(result, k)` fills it. `camera_selected` lets the window link selection."""
 
     camera_selected = Signal(int)
+    triplet_selected = Signal(int)  # the user stepped to another triplet: the main window follows
 
     def __init__(self, parent=None):
         super().__init__(parent)
@@ -103,9 +104,9 @@ class TripletInspector(QDialog):
         for c in (self.show_epipoles, self.show_lines, self.show_matches):
             c.toggled.connect(self._draw_overlays)
         self.prev_button = QPushButton("◀ Previous")
-        self.prev_button.setToolTip("The previous triplet of the cover list")
+        self.prev_button.setToolTip("The previous triplet kept in the cover")
         self.next_button = QPushButton("Next ▶")
-        self.next_button.setToolTip("The next triplet of the cover list")
+        self.next_button.setToolTip("The next triplet kept in the cover")
         self.next_collinear = QPushButton("Next collinear")
         self.next_collinear.setToolTip("The next kept collinear triplet")
         fit = QPushButton(icon=qicon("fit"), text="Fit")
@@ -189,15 +190,24 @@ class TripletInspector(QDialog):
         self.text.setHtml(self._html(info))
         self._overlay = []
         self._draw_overlays()
-        n = len(result.cover.triplets)
-        self.prev_button.setEnabled(k > 0)
-        self.next_button.setEnabled(k < n - 1)
+        self.prev_button.setEnabled(self._neighbour(-1) is not None)
+        self.next_button.setEnabled(self._neighbour(+1) is not None)
+
+    def _neighbour(self, d: int) -> int | None:
+        """The kept triplet before (d < 0) or after the one shown, as the cover view lists them; None at an end."""
+        kept = np.flatnonzero(self.result.cover.kept)
+        side = kept[kept < self.info.index] if d < 0 else kept[kept > self.info.index]
+        return None if len(side) == 0 else int(side[-1] if d < 0 else side[0])
+
+    def _go(self, k: int) -> None:
+        self.show_triplet(self.result, k)
+        self.triplet_selected.emit(k)
 
     def _step(self, d):
         if self.result is not None and self.info is not None:
-            k = self.info.index + d
-            if 0 <= k < len(self.result.cover.triplets):
-                self.show_triplet(self.result, k)
+            k = self._neighbour(d)
+            if k is not None:
+                self._go(k)
 
     def _step_collinear(self):
         if self.result is None or self.info is None:
@@ -206,7 +216,7 @@ class TripletInspector(QDialog):
         cand = np.flatnonzero(c.kept & c.collinear)
         if len(cand):
             later = cand[cand > self.info.index]
-            self.show_triplet(self.result, int(later[0] if len(later) else cand[0]))
+            self._go(int(later[0] if len(later) else cand[0]))
 
     def _camera_clicked(self, k):
         if self.info is not None:

@@ -53,9 +53,24 @@ def test_collinear_triplet_is_highlighted_and_opens_the_inspector(finished, qtbo
     for i in c.triplets[k]:
         assert w.graph_view.nodes[int(i)].state == "related"
     assert w.scene_view.builder.related == set(int(i) for i in c.triplets[k])
-    # navigation
+    # navigation: over the kept triplets only, and the main window follows (issue 18 item 7)
     insp.next_collinear.click()
     assert insp.info.index != k and insp.info.collinear
+    assert w.selection.triplet == insp.info.index and w.selection.source == "inspector"
+    kept = [int(j) for j in np.flatnonzero(c.kept)]
+    j = kept.index(insp.info.index)
+    if j + 1 < len(kept):
+        insp.next_button.click()
+        assert insp.info.index == kept[j + 1] and w.selection.triplet == kept[j + 1]
+        insp.prev_button.click()
+    assert insp.info.index == kept[j]
+    while insp.prev_button.isEnabled():
+        insp.prev_button.click()
+    assert insp.info.index == kept[0]
+    dropped = int(np.flatnonzero(~c.kept[:kept[-1]])[0])  # from a dropped triplet, Next goes to the next kept one
+    insp.show_triplet(w.result, dropped)
+    insp.next_button.click()
+    assert insp.info.index == min(i for i in kept if i > dropped)
     insp.close()
 
 
