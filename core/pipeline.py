@@ -342,18 +342,27 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
     from .refine.filtering import clean
 
     out, notes = [], []
+    cameras = np.array([max(m.n_registered, 1) for m in models], float)
+    ends = np.cumsum(cameras) / max(cameras.sum(), 1.0)  # a model's share of the stage: its cameras
     for k, m in enumerate(models):
         _check(cancel)
-        if progress:
-            progress("bundle_adjustment", k / len(models), f"model {k + 1} of {len(models)}")
+        lo, hi = (0.0 if k == 0 else ends[k - 1]), ends[k]
+        at = lambda f: lo + (hi - lo) * f  # noqa: E731 - a fraction of this model's share
+        name = f"model {k + 1} of {len(models)}"
         refine_focal = not m.metric
+        upgraded = 0.0 if m.metric else 0.5  # a projective model's metric upgrade, then the BA rounds
         if not m.metric:
-            m = _upgrade(m, options, cancel)
+            m = _upgrade(m, options, cancel, _span(progress, at(0.0), at(upgraded), f"{name}: metric upgrade"))
         if options.bundle_adjustment:
-            # two rounds, as COLMAP does: BA, drop observations off by more than 4 px, BA again
+            # two rounds, as COLMAP does: BA, drop observations off by more than 4 px, BA again; the
+            # second starts near the optimum and ends sooner (0.011 against 0.008 min on the sample)
+            mid = upgraded + 0.6 * (1 - upgraded)
+            _span(progress, at(upgraded), at(mid), f"{name}: bundle adjustment, round 1 of 2")
             m = bundle_adjust(m, refine_focal=refine_focal, cancel=cancel)
+            _span(progress, at(mid), at(1.0), f"{name}: bundle adjustment, round 2 of 2")
             m = bundle_adjust(clean(m, max_error_px=4.0), refine_focal=refine_focal, cancel=cancel)
             m = clean(m, max_error_px=4.0)
+        _span(progress, at(1.0), at(1.0), f"{name}: done")
         note = focal_warning(m)
         if note:
             notes.append(note)
@@ -362,7 +371,18 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
     return out, notes
 
 
-def _upgrade(m: Model, options: PipelineOptions, cancel) -> Model:
+def _span(progress, lo: float, hi: float, what: str):
+    """A callback f -> bundle adjustment's progress lo + (hi - lo) f, for one step; it reports the step's start."""
+    if progress is None:
+        return None
+
+    def say(f: float, message: str = "") -> None:
+        progress("bundle_adjustment", lo + (hi - lo) * f, what + (f": {message}" if message else ""))
+    say(0.0)
+    return say
+
+
+def _upgrade(m: Model, options: PipelineOptions, cancel, progress=None) -> Model:
     """Projective BA (when enabled), then self-calibration to a Euclidean model.
 
     The metric cameras use the constrained pinhole intrinsics (zero skew,
@@ -379,11 +399,13 @@ def _upgrade(m: Model, options: PipelineOptions, cancel) -> Model:
     P, X = m.P, np.c_[m.points, np.ones(len(m.points))]
     projective_ba = {}
     if options.bundle_adjustment:
-        r = projective_bundle_adjust(P, X, m.tracks, ProjectiveBAOptions(), cancel=cancel)
+        r = projective_bundle_adjust(P, X, m.tracks, ProjectiveBAOptions(), cancel=cancel,
+                                     progress=None if progress is None else lambda f, msg="": progress(0.6 * f, msg))
         P, X = r.P, r.X_h
         projective_ba = {"mean_error_px": float(r.mean_error_after), "mean_error_inliers_px": float(r.mean_error_inliers),
                          "mean_error_before_px": float(r.mean_error_before), "iterations": int(r.iterations)}
-    up = metric_upgrade(P, m.sizes, X, tracks=m.tracks, cancel=cancel)
+    up = metric_upgrade(P, m.sizes, X, tracks=m.tracks, cancel=cancel, progress=None if progress is None else
+                        lambda f, msg="": progress((0.6 if options.bundle_adjustment else 0.0) + 0.4 * f, msg))
     reg = m.registered & up.registered
     K = up.K_pinhole if up.K_pinhole is not None else up.K
     Pm = np.full_like(P, np.nan)

@@ -33,7 +33,14 @@ def test_two_parts_give_two_models_and_two_sparse_folders(tmp_path):
     avg = pipeline.run_averaging(inputs, cover, options)
     before = pipeline.run_recovery(inputs, avg, options)
     assert sorted(m.n_registered for m in before) == [6, 8]
-    models, notes = pipeline.refine(before, options)
+    seen = []
+    models, notes = pipeline.refine(before, options, progress=lambda stage, f, msg: seen.append((stage, f, msg)))
+    # issue 18 item 6: bundle adjustment reports each round of each model, each model by its share of cameras
+    fractions = [f for _, f, _ in seen]
+    assert {stage for stage, _, _ in seen} == {"bundle_adjustment"} and fractions == sorted(fractions)
+    assert fractions[-1] == 1.0 and any(0 < f < 1 for f in fractions)
+    assert any(msg.startswith("model 2 of 2: bundle adjustment, round 2 of 2") for _, _, msg in seen)
+    assert abs(next(f for _, f, msg in seen if msg.startswith("model 2 of 2")) - 8 / 14) < 1e-9
     result = pipeline.Result(inputs, "vc", decision, cover, avg, before, models, {"total": 0.0}, options,
                              ["the viewing graph falls apart: 2 separate models"])
     out = pipeline.write_outputs(result, tmp_path / "out")
