@@ -58,6 +58,18 @@ EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_RECONSTRUCTION, EXIT_CANCELLED = 0, 1, 
 INPUT_FILE_SUFFIXES = (".db", ".mat")
 
 
+GUIDE = """1. Open a folder of images (File > Open folder, or drop it on the window). A calibration file beside \
+the images (calib.txt, K.txt, cameras.txt) is used; otherwise the EXIF focal length, or self-calibration.
+2. Check the settings on the left (each has a tooltip) and press Run (Ctrl+R). Every stage shows its progress; \
+Cancel (Esc) stops it and keeps the last result.
+3. Read the result in the three views: the viewing graph (images and verified pairs), the triplet cover (orange: \
+collinear triplets, violet diamonds: virtual cameras) and the 3D result. A click in one view selects in all three.
+4. Click a triplet to open the inspector: why it is collinear, its epipoles and 3-view match, and what its virtual \
+camera changed. Click a pair in the graph for its matches.
+5. Save the project (Ctrl+S) to reopen it without recomputing, and export the COLMAP model, a PLY or the full \
+output folder (File > Export)."""
+
+
 class MainWindow(QMainWindow):
     """The application window. `headless=True` reports errors on stderr instead of message boxes."""
 
@@ -66,6 +78,8 @@ class MainWindow(QMainWindow):
     def __init__(self, headless: bool = False, ba_in_subprocess: bool = True):
         super().__init__()
         self.headless = headless
+        self.ask_before_closing = not headless  # an unsaved result: ask before it is lost (tests turn it off)
+        self.unsaved = False  # a result from a run that is in no project yet
         self.ba_in_subprocess = ba_in_subprocess
         self.setWindowTitle("Linea")
         self.setWindowIcon(qicon("app"))
@@ -190,6 +204,8 @@ class MainWindow(QMainWindow):
         self.act_reset_view = act("Reset view", self.scene_view.reset_view, "Ctrl+0", "reset-view",
                                   "Look along the camera path again")
         self.act_about = act("About Linea", self.about)
+        self.act_guide = act("Quick guide", self.guide, "F1", None, "What to do, step by step, and where to look")
+        self.act_shortcuts = act("Keyboard shortcuts", self.shortcuts, None, None, "Every shortcut of the window")
 
         mb = self.menuBar()
         m = mb.addMenu("&File")
@@ -225,6 +241,9 @@ class MainWindow(QMainWindow):
         m.addAction(self.settings_dock.toggleViewAction())
         m.addAction(self.log_dock.toggleViewAction())
         m = mb.addMenu("&Help")
+        m.addAction(self.act_guide)
+        m.addAction(self.act_shortcuts)
+        m.addSeparator()
         m.addAction(self.act_about)
 
         tb = self.addToolBar("Main")
@@ -459,6 +478,7 @@ class MainWindow(QMainWindow):
         self.thread = None
         self.result_path = self.input_path
         self._show_result(result)
+        self.unsaved = self.project_dir is None  # in a project, it is saved just below
         r = result.report()
         log.info("done: %s, %d of %d cameras registered, %.3f px (%.3f px before BA), %s",
                  r["method"], r["n_registered"], r["n_images"], r["mean_reprojection_error_px"],
@@ -631,6 +651,7 @@ class MainWindow(QMainWindow):
             self.error("Cannot save the project", str(e))
             return False
         self.project_dir = self.work_dir = folder.resolve()
+        self.unsaved = False
         self._update_title()
         if not quiet:
             log.info("project saved in %s", folder)
@@ -648,6 +669,7 @@ class MainWindow(QMainWindow):
         self.stage_label.setText("Ready")
         self.input_path = p.input_path
         self.project_dir = self.work_dir = p.folder.resolve()
+        self.unsaved = False
         self._show_result(p.result)
         self.result_path = self.input_path if p.result is not None else None
         if p.result is not None:
@@ -764,6 +786,15 @@ class MainWindow(QMainWindow):
                           "camera centres are collinear: tensor averaging with virtual cameras (VC) and rank-4 "
                           "averaging (R4).", QMessageBox.Information)
 
+    def guide(self):
+        self.show_message("Quick guide", GUIDE, QMessageBox.Information)
+
+    def shortcuts(self):
+        """The shortcuts as the actions define them, so the list cannot go stale."""
+        rows = sorted({(a.text().replace("&", "").rstrip("…"), a.shortcut().toString(QKeySequence.NativeText))
+                       for a in self.findChildren(QAction) if not a.shortcut().isEmpty()}, key=lambda r: r[1])
+        self.show_message("Keyboard shortcuts", "\n".join(f"{key}\t{text}" for text, key in rows), QMessageBox.Information)
+
     def dragEnterEvent(self, e):
         if e.mimeData().hasUrls() and any(u.isLocalFile() for u in e.mimeData().urls()):
             e.acceptProposedAction()
@@ -786,7 +817,27 @@ class MainWindow(QMainWindow):
         if spare > 0:
             self.resizeDocks([self.settings_dock], [self.settings_dock.width() + min(spare, 40)], Qt.Horizontal)
 
+    def _answer_close(self, answer):
+        if answer == QMessageBox.Save and not self.save_project_as():
+            return  # the save was cancelled or failed: stay open
+        if answer in (QMessageBox.Save, QMessageBox.Discard):
+            self.unsaved = False
+            QTimer.singleShot(0, self.close)
+
     def closeEvent(self, e):
+        if self.ask_before_closing and self.unsaved and self.result is not None:
+            e.ignore()  # answered in _answer_close, without blocking the event loop
+            if not any(b.windowTitle() == "Unsaved result" for b in self.message_boxes):
+                box = QMessageBox(QMessageBox.Question, "Unsaved result",
+                                  "The last reconstruction is in no project yet. Save it before quitting?",
+                                  QMessageBox.Save | QMessageBox.Discard | QMessageBox.Cancel, self)
+                box.setWindowModality(Qt.WindowModal)
+                box.setAttribute(Qt.WA_DeleteOnClose)
+                self.message_boxes.append(box)
+                box.finished.connect(lambda _=None, b=box: self.message_boxes.remove(b) if b in self.message_boxes else None)
+                box.buttonClicked.connect(lambda button, b=box: self._answer_close(b.standardButton(button)))
+                box.open()
+            return
         for t in [self.thread, *self.zombies]:
             if t is not None:
                 t.cancel()

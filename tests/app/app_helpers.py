@@ -50,6 +50,7 @@ def make_window(**kw):
     from app.main_window import MainWindow
 
     w = MainWindow(**kw)
+    w.ask_before_closing = False  # tests close windows with results they never save
     w.resize(1500, 950)
     w.show()
     wait_until(lambda: w.isVisible(), 5)

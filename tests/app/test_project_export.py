@@ -169,3 +169,47 @@ def test_output_folder_dialog_opens_a_typed_folder_that_ends_in_a_separator(them
     edit.setText("")  # nothing typed: the folder shown
     d.accept()
     assert d.chosen == tmp_path / "inside"
+
+
+def test_quitting_with_an_unsaved_result_asks_first(themed_app, sample6, tmp_path):
+    """Issue 18 item 10: Cancel keeps the window, Save saves a project and then quits."""
+    from unittest import mock
+
+    from PySide6.QtWidgets import QMessageBox
+
+    from app_helpers import synthetic_result
+
+    w = make_window()
+    try:
+        assert w.open_path(sample6)
+        w._show_result(synthetic_result())
+        w.ask_before_closing, w.unsaved = True, True
+
+        def ask():
+            w.close()
+            assert wait_until(lambda: any(b.windowTitle() == "Unsaved result" for b in w.message_boxes), 3)
+            return next(b for b in w.message_boxes if b.windowTitle() == "Unsaved result")
+
+        ask().button(QMessageBox.Cancel).click()
+        assert w.isVisible() and w.unsaved
+        with mock.patch("app.main_window.choose_output_folder", return_value=tmp_path / "kept"):
+            ask().button(QMessageBox.Save).click()
+        assert projects.is_project(tmp_path / "kept") and not w.unsaved
+        assert wait_until(lambda: not w.isVisible(), 3)
+    finally:
+        w.ask_before_closing = False
+        w.close()
+
+
+def test_help_has_a_guide_and_the_shortcuts(finished):
+    w = finished
+    w.shortcuts()
+    assert wait_until(lambda: w.message_boxes, 2)
+    text = w.message_boxes[-1].text()
+    w.message_boxes[-1].done(0)
+    for key, what in (("Ctrl+R", "Run"), ("Ctrl+S", "Save"), ("F1", "Quick guide"), ("Ctrl+1", "Maximise viewing graph")):
+        assert f"{key}\t{what}" in text, text
+    w.act_guide.trigger()
+    assert wait_until(lambda: w.message_boxes, 2)
+    assert "Run (Ctrl+R)" in w.message_boxes[-1].text()
+    w.message_boxes[-1].done(0)
