@@ -362,6 +362,70 @@ def line_scale(result, info: TripletInfo) -> LineScale | None:
                      int(ok.sum()), stage)
 
 
+def models_without_virtual_cameras(result, cancel=None) -> list:
+    """The run's models before BA, had it built no virtual cameras: the same input, cover and settings.
+
+    Averaging and recovery run again (seconds on a few dozen cameras), so
+    the caller runs this off the GUI thread; `cancel()` stops it.
+    """
+    from dataclasses import replace
+
+    from core import pipeline
+
+    o = result.options
+    o = replace(o, solver=replace(o.solver, virtual_cameras="off"))
+    averaged = pipeline.run_averaging(result.inputs, result.cover, o, cancel=cancel)
+    return pipeline.run_recovery(result.inputs, averaged, o, cancel=cancel)
+
+
+@dataclass
+class VirtualEffect:
+    """What the virtual cameras changed for one triplet: its cameras before BA with them and without them.
+
+    The reprojection error covers the observations in the triplet's three
+    images. For a metric model also: where c sits on the line (r = |bc| / |ab|),
+    and how far the three cameras moved once the two models are aligned on
+    all their common cameras (a similarity), centres in units of |ab|.
+    """
+
+    reprojection_px: tuple[float, float]  # (with, without)
+    ratio: tuple[float, float] | None = None
+    centre_shift: float | None = None
+    rotation_shift_deg: float | None = None
+
+
+def _triplet_reprojection(model, cams: np.ndarray) -> float:
+    e = model.reprojection_errors()
+    t = model.tracks
+    seen = np.isin(t.image[model.registered[t.image]], cams)
+    return float(np.mean(e[seen])) if seen.any() else float("nan")
+
+
+def virtual_effect(result, info: TripletInfo, without: list) -> VirtualEffect | None:
+    """VirtualEffect of triplet `info` between the run's models before BA and `without`; None if either lacks it."""
+    from core.evaluate import align_similarity
+    from core.geometry import rotation_angle_deg
+
+    cams = np.array(info.cameras)
+    pick = lambda models: next((m for m in models if m.registered[cams].all()), None)  # noqa: E731
+    w, wo = pick(result.models_before_ba), pick(without)
+    if w is None or wo is None:
+        return None
+    effect = VirtualEffect((_triplet_reprojection(w, cams), _triplet_reprojection(wo, cams)))
+    if not (w.metric and wo.metric and w.C is not None and wo.C is not None):
+        return effect
+    a, b, c = cams
+    ratio = lambda m: float(np.linalg.norm(m.C[c] - m.C[b]) / max(np.linalg.norm(m.C[b] - m.C[a]), 1e-300))  # noqa: E731
+    both = np.flatnonzero(w.registered & wo.registered)
+    s, A, tau = align_similarity(wo.R[both], wo.C[both], w.R[both], w.C[both])
+    moved = np.linalg.norm(s * wo.C[cams] @ A.T + tau - w.C[cams], axis=1)
+    turned = rotation_angle_deg(w.R[cams] @ A @ np.swapaxes(wo.R[cams], 1, 2))
+    effect.ratio = (ratio(w), ratio(wo))
+    effect.centre_shift = float(moved.max() / max(np.linalg.norm(w.C[b] - w.C[a]), 1e-300))
+    effect.rotation_shift_deg = float(turned.max())
+    return effect
+
+
 def triplet_adjacency(triplets: np.ndarray) -> np.ndarray:
     """(E, 2) pairs of triplet indices that share two cameras (the edges of the cover graph)."""
     t = np.sort(np.asarray(triplets, int).reshape(-1, 3), axis=1)

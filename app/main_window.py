@@ -838,6 +838,9 @@ class MainWindow(QMainWindow):
                 box.buttonClicked.connect(lambda button, b=box: self._answer_close(b.standardButton(button)))
                 box.open()
             return
+        for d in (self.match_viewer, self.inspector):  # the inspector may be computing on a thread of its own
+            if d is not None:
+                d.close()
         for t in [self.thread, *self.zombies]:
             if t is not None:
                 t.cancel()
@@ -969,6 +972,7 @@ def take_screenshots(window: MainWindow, a) -> list[str]:
         window.open_inspector(k)
         dlg = window.inspector
         dlg.resize(1400, 900)
+        wait_until(lambda: not dlg.busy, 120, app)  # what the virtual cameras changed, computed on its thread
         wait_until(lambda: False, 0.4, app)
         save(dlg.grab().toImage(), a.screenshot_inspector)
     return out

@@ -7,7 +7,9 @@ coincide when the centres are collinear: a point cannot be transferred,
 which is exactly why such triplets need a virtual camera or rank-4
 averaging). Beside them: the collinearity measures against their
 thresholds, why the triplet was kept, dropped or given a virtual camera,
-and its consistency residuals.
+and its consistency residuals. For a triplet with a virtual camera it also
+shows what that changed: its cameras before BA against those of the same
+run without virtual cameras, computed on a thread when first asked for.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import html
 import math
 
 import numpy as np
-from PySide6.QtCore import QPointF, QRectF, Qt, Signal
+from PySide6.QtCore import QPointF, QRectF, Qt, QThread, Signal
 from PySide6.QtGui import QBrush, QColor, QFont, QPainter, QPainterPath, QPen, QPolygonF
 from PySide6.QtWidgets import (QCheckBox, QDialog, QGraphicsItem, QHBoxLayout, QLabel, QPushButton, QSplitter, QTextBrowser,
                                QVBoxLayout, QWidget)
@@ -83,6 +85,24 @@ class MeasureGauge(QWidget):
         p.end()
 
 
+class WithoutVirtualCameras(QThread):
+    """`inspect_data.models_without_virtual_cameras(result)` off the GUI thread; `done(result, models or error)`."""
+
+    done = Signal(object, object)
+
+    def __init__(self, result, parent=None):
+        super().__init__(parent)
+        self.result = result
+
+    def run(self):
+        try:
+            out = inspect_data.models_without_virtual_cameras(self.result, cancel=self.isInterruptionRequested)
+        except Exception as e:  # the run cannot be redone without them: said in the text
+            out = e
+        if not self.isInterruptionRequested():  # a stopped run is no answer
+            self.done.emit(self.result, out)
+
+
 class TripletInspector(QDialog):
     """Non-modal; `show_triplet(result, k)` fills it. `camera_selected` lets the window link selection."""
 
@@ -93,6 +113,8 @@ class TripletInspector(QDialog):
         super().__init__(parent)
         self.setWindowTitle("Triplet inspector")
         fit_to_screen(self, 1280, 860)
+        self._without = None  # (result, models before BA without virtual cameras, or the error)
+        self._worker = None
         self.canvas = ImageCanvas()
         self.show_epipoles = QCheckBox("Epipoles", checked=True)
         self.show_epipoles.setToolTip("In each image, the epipoles of the other two cameras (where their centres project)")
@@ -187,6 +209,8 @@ class TripletInspector(QDialog):
                                      info.angle_threshold_deg, "°")
         self.ratio_gauge.set_measure("epipole ratio (reference measure)", info.epipole_ratio, info.epipole_threshold,
                                      active=not info.calibrated)
+        if info.virtual is not None:
+            self._compute_without(result)
         self.text.setHtml(self._html(info))
         self._overlay = []
         self._draw_overlays()
@@ -269,6 +293,7 @@ class TripletInspector(QDialog):
             out.append("none")
         out.append("</p>")
         out.append(self._line_scale_html(t))
+        out.append(self._virtual_effect_html(t))
         if t.virtual_centre is not None:
             X = t.virtual_centre
             out.append(f"<p><b>Virtual camera centre</b><br>({X[0]:.3f}, {X[1]:.3f}, {X[2]:.3f}) in the model frame</p>")
@@ -280,6 +305,61 @@ class TripletInspector(QDialog):
                           f"<span style='color:{style.ROLE['epipole_2']}'>✚ e({names[o2]})</span>")
         out.append(f"<p style='color:{style.MUTED}'><b>Epipoles</b><br>" + "<br>".join(legend) + "</p>")
         return "".join(out)
+
+    def _compute_without(self, result) -> None:
+        if (self._without is not None and self._without[0] is result) or (self.busy and self._worker.result is result):
+            return
+        self._stop_worker()
+        self._worker = WithoutVirtualCameras(result, self)
+        self._worker.done.connect(self._without_done)
+        self._worker.start()
+
+    @property
+    def busy(self) -> bool:
+        """Still computing the run without virtual cameras."""
+        return self._worker is not None and self._worker.isRunning()
+
+    def _without_done(self, result, out) -> None:
+        self._without = (result, out)
+        if self.info is not None and self.result is result:
+            self.text.setHtml(self._html(self.info))
+
+    def _stop_worker(self) -> None:
+        if self.busy:
+            self._worker.requestInterruption()
+            self._worker.wait(10000)
+
+    def closeEvent(self, e):
+        self._stop_worker()
+        super().closeEvent(e)
+
+    def _virtual_effect_html(self, t: inspect_data.TripletInfo) -> str:
+        """The triplet's cameras with its virtual camera and without: did the virtual cameras matter here?"""
+        if t.virtual is None:
+            return ""
+        head = "<p><b>What the virtual cameras changed</b><br>"
+        if self._without is None or self._without[0] is not self.result:
+            return head + "computing the same run without virtual cameras…</p>"
+        out = self._without[1]
+        if isinstance(out, Exception):
+            return head + f"without virtual cameras the run fails: {html.escape(str(out))}</p>"
+        e = inspect_data.virtual_effect(self.result, t, out)
+        if e is None:
+            return head + "without virtual cameras these three cameras are not in one model.</p>"
+        rows = [f"reprojection error in these three images: {e.reprojection_px[0]:.3f} px with, "
+                f"{e.reprojection_px[1]:.3f} px without"]
+        if e.ratio is not None:
+            a, b, c = (short_name(n) for n in t.names)
+            rows.append(f"r = |{b}{c}| / |{a}{b}|: {e.ratio[0]:.4f} with, {e.ratio[1]:.4f} without")
+            rows.append(f"the three cameras moved by up to {e.centre_shift:.2g} |{a}{b}| and "
+                        f"{e.rotation_shift_deg:.2g}°, the two models aligned on all their cameras")
+        why = ""
+        if e.ratio is not None and self.result.options.solver.refine == "tracks":
+            why = (f"<p style='color:{style.MUTED}'>This run re-solves the centres from all tracks after the averaging "
+                   "(refine tracks), which leaves little for the virtual cameras to change; the paper's chain alone "
+                   "(<code>linea reconstruct --refine none</code>) shows their own effect.</p>")
+        return (head + "this run against the same run without virtual cameras, both before BA:<br>"
+                + "<br>".join(rows) + "</p>" + why)
 
     def _line_scale_html(self, t: inspect_data.TripletInfo) -> str:
         """Where c sits on the line, from all matches, from the virtual camera's one match, and in the model."""

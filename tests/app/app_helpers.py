@@ -97,7 +97,8 @@ class RunProbe:
         self.timer.stop()
 
 
-def synthetic_result(layout: str = "mixed", n: int = 8, method: str = "vc", seed: int = 1, virtual_cameras: str = "on"):
+def synthetic_result(layout: str = "mixed", n: int = 8, method: str = "vc", seed: int = 1, virtual_cameras: str = "on",
+                     refine: str = "tracks"):
     """A small Result from a synthetic scene (no images, no front end): some triplets collinear, some not.
 
     Built with the same pipeline stages the GUI calls, minus BA (so it takes a fraction of a second).
@@ -110,7 +111,7 @@ def synthetic_result(layout: str = "mixed", n: int = 8, method: str = "vc", seed
     g = measure(scene, MeasureOptions(noise_px=0.3, calibrated=True, seed=seed))
     inputs = pipeline.Inputs("tracks", Path(f"synthetic-{layout}"), g, build_tracks(g), "synthetic (exact K)")
     o = pipeline.PipelineOptions(method=method, bundle_adjustment=False)
-    o = replace(o, solver=replace(o.solver, virtual_cameras=virtual_cameras))
+    o = replace(o, solver=replace(o.solver, virtual_cameras=virtual_cameras, refine=refine))
     m, d, cover = pipeline.make_cover(g, o)
     avg = pipeline.run_averaging(inputs, cover, o)
     models = pipeline.run_recovery(inputs, avg, o)

@@ -51,6 +51,24 @@ def test_line_scale_of_collinear_triplets_follows_the_scene(mixed):
         assert abs(ls.from_match / truth - 1) < 0.3  # one match: measured up to 14 % off
 
 
+def test_what_the_virtual_cameras_changed_shows_where_they_matter():
+    """Issue 14 item 5: on the paper's chain they move a collinear triplet's cameras; where the centres are
+    re-solved from all tracks they change (next to) nothing, which the inspector must be able to show."""
+    from app_helpers import synthetic_result
+
+    shifts = {}
+    for refine in ("none", "tracks"):
+        r = synthetic_result("mixed", n=10, refine=refine)
+        without = inspect_data.models_without_virtual_cameras(r)
+        assert r.averaged.virtual is not None and r.averaged.virtual.n > 0
+        effects = [inspect_data.virtual_effect(r, inspect_data.triplet_info(r, int(k)), without)
+                   for k in r.averaged.virtual.anchor]
+        effects = [e for e in effects if e is not None]
+        assert effects and all(e.ratio is not None and np.isfinite(e.reprojection_px).all() for e in effects)
+        shifts[refine] = max(e.centre_shift for e in effects)
+    assert shifts["tracks"] < 1e-4 < shifts["none"], shifts
+
+
 def test_sequence_layout_of_triplets_is_one_to_one():
     n = 12
     t = np.array([(a, b, c) for a in range(n) for b in range(a + 1, n) for c in range(b + 1, n)])

@@ -45,6 +45,9 @@ def test_collinear_triplet_is_highlighted_and_opens_the_inspector(finished, qtbo
     assert "COLLINEAR" in text and "below" in text
     if k in vmap:
         assert f"virtual camera v{vmap[k]}" in text
+        # what the virtual cameras changed: the same run without them, computed on the inspector's thread
+        assert wait_until(lambda: "px without" in insp.text.toPlainText(), 60), insp.text.toPlainText()
+        assert "the three cameras moved by up to" in insp.text.toPlainText()
     assert insp.angle_gauge.threshold == pytest.approx(insp.info.angle_threshold_deg)
     assert insp.info.angle_deg < insp.info.angle_threshold_deg
     img = insp.grab().toImage()
