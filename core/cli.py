@@ -60,6 +60,7 @@ class StageProgress:
 def _reconstruct_parser(sub):
     from .averaging.admm import ESSENTIAL_CONSTRAINTS, AveragingOptions
     from .graph.cover import CoverOptions
+    from .pipeline import REFINE_FOCAL, PipelineOptions
     from .solver import REFINE_STEPS, VIRTUAL_CAMERAS, SolverOptions
 
     p = sub.add_parser("reconstruct", help="reconstruct an image folder, a COLMAP database or a track file")
@@ -84,6 +85,9 @@ def _reconstruct_parser(sub):
     p.add_argument("--essential-constraints", default=AveragingOptions.essential_constraints, choices=ESSENTIAL_CONSTRAINTS,
                    help="calibrated averaging (GESFM, and VC's): the paired spectrum and essential blocks (spectral), "
                         "or the paper's eq. 8 in full, X + Y a block rotation too (eq8)")
+    p.add_argument("--refine-focal", choices=REFINE_FOCAL, default=PipelineOptions.refine_focal,
+                   help="bundle adjustment and a calibrated focal length: auto (default) refines a prior from EXIF, "
+                        "--focal or a database and keeps a calibration file's; on refines any; off keeps any")
     p.add_argument("--no-ba", action="store_true", help="skip bundle adjustment")
     p.add_argument("--threads", type=int, default=0, help="worker processes for features and matching (0: all cores)")
     p.add_argument("--seed", type=int, default=0, help="random seed (RANSAC, sampling); the run is deterministic for a seed")
@@ -109,6 +113,7 @@ def _options_from_args(a):
     frontend = FrontendOptions(pairing=a.pairing, overlap=a.overlap, threads=threads)
     cover = CoverOptions(angle_cos_threshold=a.angle_threshold, epipole_threshold=a.epipole_threshold)
     return PipelineOptions(method=a.method, calibration=a.calibration, focal=a.focal, uncalibrated=a.uncalibrated,
+                           refine_focal=a.refine_focal,
                            frontend=frontend,
                            solver=SolverOptions(cover=cover, seed=a.seed, refine=a.refine,
                                                 virtual_cameras=a.virtual_cameras,

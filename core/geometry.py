@@ -103,3 +103,25 @@ def camera_centre(P: np.ndarray) -> np.ndarray:
     _, _, vt = np.linalg.svd(P)
     return vt[..., -1, :]
 
+
+
+def radial_distort(x: np.ndarray, k: np.ndarray | float) -> np.ndarray:
+    """COLMAP's SIMPLE_RADIAL lens: normalised points x (..., 2) to x (1 + k |x|^2)."""
+    k = np.asarray(k, float)[..., None]
+    return x * (1.0 + k * np.sum(x * x, axis=-1, keepdims=True))
+
+
+def radial_undistort(x: np.ndarray, k: np.ndarray | float, iterations: int = 20) -> np.ndarray:
+    """The inverse of `radial_distort`: solve r (1 + k r^2) = |x| for r by Newton's method, from r = |x|.
+
+    Where no r exists (k < 0 and |x| beyond the lens model's fold, r = 1 / sqrt(-3k)) the point is NaN.
+    """
+    k = np.asarray(k, float)
+    rd = np.linalg.norm(x, axis=-1)
+    r = rd.copy()
+    for _ in range(iterations):
+        r = r - (r + k * r ** 3 - rd) / (1.0 + 3.0 * k * r ** 2)
+    fold = (k < 0) & (r > 1.0 / np.sqrt(np.maximum(-3.0 * k, 1e-300)))
+    ok = np.isfinite(r) & (r >= 0) & ~fold & (np.abs(r + k * r ** 3 - rd) <= 1e-9 * np.maximum(rd, 1.0))
+    scale = np.divide(r, rd, out=np.ones_like(rd), where=rd > 0)
+    return np.where(ok[..., None], x * scale[..., None], np.nan)

@@ -42,6 +42,10 @@ class PipelineOptions:
     calibration: str | None = None  # KITTI calib.txt, 3x3 K.txt, COLMAP cameras.txt/.bin
     focal: float | None = None  # pixels; principal point at the image centre
     uncalibrated: bool = False
+    # bundle adjustment's focal length for calibrated input: "auto" refines a prior (EXIF, --focal, a
+    # database's prior) and keeps a calibration file's; "on" refines any, "off" keeps any. A
+    # self-calibrated focal length is always refined.
+    refine_focal: str = "auto"
     frontend: FrontendOptions = field(default_factory=FrontendOptions)
     solver: SolverOptions = field(default_factory=SolverOptions)
     bundle_adjustment: bool = True
@@ -59,6 +63,7 @@ class Inputs:
     calibration_source: str
     images_dir: Path | None = None
     timings: dict = field(default_factory=dict)
+    focal_prior: bool = False  # K is a prior to refine (EXIF, --focal, a database's prior), not a calibration
 
 
 @dataclass
@@ -141,7 +146,15 @@ def _focal_info(m: Model) -> dict:
     if m.K is None or not m.metric:
         return {}
     f = 0.5 * (m.K[m.registered, 0, 0] + m.K[m.registered, 1, 1])
-    return {"focal_px_median": float(np.median(f))} if len(f) else {}
+    if not len(f):
+        return {}
+    out = {"focal_px_median": float(np.median(f))}
+    if m.info.get("focal"):  # a metric input's focal length: its prior, and whether BA refined it
+        out.update(focal_prior_px=m.info["focal"]["prior_px"], focal_refined_in_ba=m.info["focal"]["refined_in_ba"],
+                   lens="SIMPLE_RADIAL" if "radial_k" in m.info["focal"] else "PINHOLE")
+        if "radial_k" in m.info["focal"]:
+            out["radial_k"] = m.info["focal"]["radial_k"]
+    return out
 
 
 def _stage_progress(progress: Progress | None, stage: str):
@@ -173,35 +186,43 @@ def input_kind(path: Path) -> str:
 
 
 CALIBRATION_FILES = ("calib.txt", "K.txt", "cameras.txt", "cameras.bin")
+REFINE_FOCAL = ("auto", "on", "off")
+# a prior focal length that bundle adjustment moves by more than this is reported. A judgement, not a
+# measurement: an EXIF focal length converted from the lens and sensor is usually a few per cent off
+FOCAL_PRIOR_CHANGE = 0.10
 
 
-def resolve_intrinsics(options: PipelineOptions, names, paths, sizes) -> tuple[np.ndarray | None, str]:
-    """K per image and where it came from: file, focal, a calibration file beside the images, EXIF, or none."""
+def resolve_intrinsics(options: PipelineOptions, names, paths, sizes) -> tuple[np.ndarray | None, str, bool]:
+    """K per image, where it came from (file, focal, a calibration file beside the images, EXIF, or none), and
+    whether it is a prior that bundle adjustment refines (EXIF, --focal) rather than a calibration."""
     from .io.calibration import K_from_focal, read_calibration
 
     given = [options.calibration is not None, options.focal is not None, options.uncalibrated]
     if sum(given) > 1:
         raise InputError("give at most one of --calibration, --focal and --uncalibrated")
     n = len(names)
+    if options.refine_focal not in REFINE_FOCAL:
+        raise InputError(f"--refine-focal must be one of {', '.join(REFINE_FOCAL)}, not {options.refine_focal!r}")
     if options.uncalibrated:
-        return None, "none (--uncalibrated)"
+        return None, "none (--uncalibrated)", False
     if options.calibration is not None:
-        return read_calibration(options.calibration, n, sizes), f"file {options.calibration}"
+        return read_calibration(options.calibration, n, sizes), f"file {options.calibration}", False
     if options.focal is not None:
         if not np.isfinite(options.focal) or options.focal <= 0:
             raise InputError(f"--focal must be a positive number of pixels, got {options.focal}")
-        return K_from_focal(float(options.focal), sizes), f"--focal {options.focal:g} px"
+        return K_from_focal(float(options.focal), sizes), f"--focal {options.focal:g} px", True
     if paths is not None:
         folder = Path(paths[0]).parent
         for name in CALIBRATION_FILES:  # a calibration shipped with the images, as KITTI does
             if (folder / name).is_file():
-                return read_calibration(folder / name, n, sizes), f"file {folder / name} (found beside the images)"
+                return (read_calibration(folder / name, n, sizes), f"file {folder / name} (found beside the images)",
+                        False)
         from .io.exif import intrinsics_from_exif
 
         K = intrinsics_from_exif(paths, sizes)
         if K is not None:
-            return K, "EXIF focal length"
-    return None, "none found (no --calibration, --focal or EXIF): uncalibrated"
+            return K, "EXIF focal length", True
+    return None, "none found (no --calibration, --focal or EXIF): uncalibrated", False
 
 
 def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), progress: Progress | None = None,
@@ -215,7 +236,7 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
         from .io.images import list_images
 
         images = list_images(path)
-        K, source = resolve_intrinsics(options, images.names, images.paths, images.sizes)
+        K, source, prior = resolve_intrinsics(options, images.names, images.paths, images.sizes)
         _check(cancel)
         fe = replace(options.frontend)
         cb = None
@@ -229,16 +250,16 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
     elif kind == "database":
         from .io.colmap_db import read_database
 
-        K = None
+        K, prior = None, False
         source = "COLMAP database cameras"
         if options.calibration is not None or options.focal is not None or options.uncalibrated:
             names, sizes = _database_images(path)
-            K, source = resolve_intrinsics(options, names, None, sizes)
+            K, source, prior = resolve_intrinsics(options, names, None, sizes)
         graph = read_database(path, K=K, calibrated=False if options.uncalibrated else None,
                               threads=options.frontend.threads, progress=_stage_progress(progress, "matching"),
                               cancel=cancel)
         if graph.calibrated and K is None:
-            source = "COLMAP database cameras (prior focal lengths)"
+            source, prior = "COLMAP database cameras (prior focal lengths)", True
         elif not graph.calibrated and K is None:
             source = "none (the database cameras carry no trusted focal length): uncalibrated"
         timings = {"features": 0.0, "matching": time.perf_counter() - t0}
@@ -255,7 +276,7 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
         raise ReconstructionError(f"{path}: no image pair could be matched and verified (no overlap?)")
     graph = screen_baselines(graph, options.frontend.threshold_px)
     tracks = build_tracks(graph)
-    return Inputs(kind, path, graph, tracks, source, images_dir, timings)
+    return Inputs(kind, path, graph, tracks, source, images_dir, timings, focal_prior=prior)
 
 
 def screen_baselines(graph: ViewGraph, threshold_px: float = 1.0) -> ViewGraph:
@@ -329,6 +350,8 @@ def run_recovery(inputs: Inputs, averaged: Averaged, options: PipelineOptions, p
                             progress=_stage_progress(progress, "recovery"), cancel=cancel)
     if not models:
         raise ReconstructionError("no group of 3 or more cameras could be stitched together")
+    for m in models:  # what refinement needs to know of the calibration
+        m.info["focal_prior"] = inputs.focal_prior
     return models
 
 
@@ -349,7 +372,8 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
         lo, hi = (0.0 if k == 0 else ends[k - 1]), ends[k]
         at = lambda f: lo + (hi - lo) * f  # noqa: E731 - a fraction of this model's share
         name = f"model {k + 1} of {len(models)}"
-        refine_focal = not m.metric
+        refine_focal = refines_focal(m, options)
+        prior = _median_focal(m) if m.metric else None
         upgraded = 0.0 if m.metric else 0.5  # a projective model's metric upgrade, then the BA rounds
         if not m.metric:
             m = _upgrade(m, options, cancel, _span(progress, at(0.0), at(upgraded), f"{name}: metric upgrade"))
@@ -357,12 +381,20 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
             # two rounds, as COLMAP does: BA, drop observations off by more than 4 px, BA again; the
             # second starts near the optimum and ends sooner (0.011 against 0.008 min on the sample)
             mid = upgraded + 0.6 * (1 - upgraded)
+            # a calibrated input's focal length refined: its lens's radial term with it (a self-calibrated
+            # model keeps the pinhole of its upgrade)
+            radial = refine_focal and prior is not None
             _span(progress, at(upgraded), at(mid), f"{name}: bundle adjustment, round 1 of 2")
-            m = bundle_adjust(m, refine_focal=refine_focal, cancel=cancel)
+            m = bundle_adjust(m, refine_focal=refine_focal, radial=radial, cancel=cancel)
             _span(progress, at(mid), at(1.0), f"{name}: bundle adjustment, round 2 of 2")
-            m = bundle_adjust(clean(m, max_error_px=4.0), refine_focal=refine_focal, cancel=cancel)
+            m = bundle_adjust(clean(m, max_error_px=4.0), refine_focal=refine_focal, radial=radial, cancel=cancel)
             m = clean(m, max_error_px=4.0)
         _span(progress, at(1.0), at(1.0), f"{name}: done")
+        if prior is not None and m.metric:
+            m.info["focal"] = {"prior_px": prior, "final_px": _median_focal(m), "refined_in_ba": bool(
+                refine_focal and options.bundle_adjustment)}
+            if m.info.get("radial") is not None:
+                m.info["focal"]["radial_k"] = float(np.median(np.asarray(m.info["radial"])[m.registered]))
         note = focal_warning(m)
         if note:
             notes.append(note)
@@ -421,8 +453,25 @@ def _upgrade(m: Model, options: PipelineOptions, cancel, progress=None) -> Model
     return Model(m.names, m.sizes, reg, Pm, pts[good], t, K=K, R=up.R, C=up.C, colors=colors, metric=True, info=info)
 
 
+def refines_focal(m: Model, options: PipelineOptions) -> bool:
+    """Whether bundle adjustment refines `m`'s focal length (see PipelineOptions.refine_focal)."""
+    if not m.metric:
+        return True  # self-calibration's estimate
+    return options.refine_focal == "on" or (options.refine_focal == "auto" and bool(m.info.get("focal_prior")))
+
+
+def _median_focal(m: Model) -> float:
+    return float(np.median(0.5 * (m.K[m.registered, 0, 0] + m.K[m.registered, 1, 1])))
+
+
 def focal_warning(m: Model) -> str | None:
-    """A note for the user when self-calibration could not pin the focal length down."""
+    """A note for the user when the focal length is in doubt: self-calibration could not pin it down, or
+    bundle adjustment moved a prior (EXIF, --focal) far."""
+    f = m.info.get("focal")
+    if f and f["refined_in_ba"] and abs(f["final_px"] / f["prior_px"] - 1) > FOCAL_PRIOR_CHANGE:
+        return (f"bundle adjustment moved the focal length from its prior {f['prior_px']:.0f} px to "
+                f"{f['final_px']:.0f} px ({100 * (f['final_px'] / f['prior_px'] - 1):+.0f} %): the EXIF or "
+                "--focal value may be wrong for these images (a crop, a converter, a zoom)")
     up = m.info.get("metric_upgrade")
     if not up:
         return None

@@ -3,7 +3,10 @@
 One PINHOLE camera per registered image (or one shared camera, when the
 focal length is refined jointly), a trivial rig and frame each, the
 observations of every track as the image's points2D, and the points with
-their colours. `write_sparse` writes COLMAP binary (cameras.bin, images.bin,
+their colours. A model with a radial lens term (`info["radial"]`, one k per
+image, from a bundle adjustment that refined it) has SIMPLE_RADIAL cameras:
+its tracks hold undistorted pixels, so that every other stage stays
+pinhole, and its points2D are the observations distorted again. `write_sparse` writes COLMAP binary (cameras.bin, images.bin,
 points3D.bin, plus rigs.bin and frames.bin, which COLMAP 3.8 ignores).
 
 Point and camera ids: image i is id i+1, track t is point3D id t+1, so a
@@ -18,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry import projection_from_pose
+from ..geometry import projection_from_pose, radial_distort, radial_undistort
 from ..model import Model
 from .calibration import COLMAP_PIXEL_OFFSET
 
@@ -43,6 +46,7 @@ def to_pycolmap(model: Model, shared_camera: bool = False):
     if shared_camera and not np.allclose(K[reg], K[reg[0]], rtol=1e-6, atol=1e-6):
         raise ValueError("shared_camera needs equal intrinsics on every registered image")
 
+    radial = model.info.get("radial")
     rec = pycolmap.Reconstruction()
     cam_of = {}
     for i in reg:
@@ -51,8 +55,12 @@ def to_pycolmap(model: Model, shared_camera: bool = False):
         if shared_camera and cid in rec.cameras:
             continue
         w, h = (int(round(v)) for v in model.sizes[i])
-        params = [K[i, 0, 0], K[i, 1, 1], K[i, 0, 2] + COLMAP_PIXEL_OFFSET, K[i, 1, 2] + COLMAP_PIXEL_OFFSET]
-        cam = pycolmap.Camera(camera_id=cid, model="PINHOLE", width=w, height=h, params=params)
+        c = [K[i, 0, 2] + COLMAP_PIXEL_OFFSET, K[i, 1, 2] + COLMAP_PIXEL_OFFSET]
+        if radial is None:
+            cam = pycolmap.Camera(camera_id=cid, model="PINHOLE", width=w, height=h, params=[K[i, 0, 0], K[i, 1, 1], *c])
+        else:
+            cam = pycolmap.Camera(camera_id=cid, model="SIMPLE_RADIAL", width=w, height=h,
+                                  params=[0.5 * (K[i, 0, 0] + K[i, 1, 1]), *c, radial[i]])
         rec.add_camera_with_trivial_rig(cam)
 
     # observations of registered images, of finite points, in tracks still seen twice
@@ -69,7 +77,10 @@ def to_pycolmap(model: Model, shared_camera: bool = False):
     p2d_idx = np.empty(len(obs), dtype=np.int64)
     for k, i in enumerate(reg):
         p2d_idx[starts[k]:ends[k]] = np.arange(ends[k] - starts[k])
-        xy = t.xy[obs[starts[k]:ends[k]]] + COLMAP_PIXEL_OFFSET
+        xy = t.xy[obs[starts[k]:ends[k]]]
+        if radial is not None:  # the observations as the lens saw them
+            xy = _lens(xy, K[i], radial[i], distort=True)
+        xy = xy + COLMAP_PIXEL_OFFSET
         image = pycolmap.Image(name=model.names[i], keypoints=np.ascontiguousarray(xy, np.float64),
                                camera_id=cam_of[int(i)], image_id=int(i) + 1)
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(model.R[i]), -model.R[i] @ model.C[i])
@@ -97,14 +108,38 @@ def to_pycolmap(model: Model, shared_camera: bool = False):
     return rec
 
 
+def _lens(xy: np.ndarray, K: np.ndarray, k: float, distort: bool) -> np.ndarray:
+    """Pixels (m, 2) through the radial term k of camera K (square pixels): distorted, or undistorted."""
+    f, c = 0.5 * (K[0, 0] + K[1, 1]), K[:2, 2]
+    x = (xy - c) / f
+    return (radial_distort(x, k) if distort else radial_undistort(x, k)) * f + c
+
+
 def from_pycolmap(rec, model: Model) -> Model:
-    """`model` with K, R, C, P and points taken from a reconstruction made by `to_pycolmap`."""
+    """`model` with K, R, C, P and points taken from a reconstruction made by `to_pycolmap`.
+
+    A SIMPLE_RADIAL camera also gives each of its images its k, and the
+    image's observations are undistorted again with the refined lens.
+    """
     K, R, C = model.K.copy(), model.R.copy(), model.C.copy()
+    old_radial = model.info.get("radial")
+    radial = None if old_radial is None else np.array(old_radial, float)
+    xy = model.tracks.xy
     for iid, image in rec.images.items():
         i = iid - 1
         cam = rec.cameras[image.camera_id]
-        fx, fy, cx, cy = np.asarray(cam.params, float)[:4]
-        K[i] = [[fx, 0.0, cx - COLMAP_PIXEL_OFFSET], [0.0, fy, cy - COLMAP_PIXEL_OFFSET], [0.0, 0.0, 1.0]]
+        K_old = K[i].copy()
+        K[i] = cam.calibration_matrix()
+        K[i, :2, 2] -= COLMAP_PIXEL_OFFSET
+        if cam.model.name == "SIMPLE_RADIAL":
+            if radial is None:
+                radial = np.zeros(model.n_images)
+            seen = model.tracks.image == i
+            if xy is model.tracks.xy:
+                xy = xy.copy()
+            k_old = 0.0 if old_radial is None else float(old_radial[i])
+            xy[seen] = _lens(_lens(xy[seen], K_old, k_old, distort=True), K[i], float(cam.params[3]), distort=False)
+            radial[i] = float(cam.params[3])
         T = image.cam_from_world()
         R[i] = T.rotation.matrix()
         C[i] = -R[i].T @ np.asarray(T.translation, float)
@@ -114,7 +149,9 @@ def from_pycolmap(rec, model: Model) -> Model:
     P = model.P.copy()
     reg = model.registered
     P[reg] = projection_from_pose(K[reg], R[reg], C[reg])
-    return replace(model, K=K, R=R, C=C, P=P, points=points, info=dict(model.info))
+    info = dict(model.info) if radial is None else dict(model.info, radial=radial)
+    tracks = model.tracks if xy is model.tracks.xy else replace(model.tracks, xy=xy)
+    return replace(model, K=K, R=R, C=C, P=P, points=points, tracks=tracks, info=info)
 
 
 def write_sparse(model: Model, folder: str | Path, shared_camera: bool = False) -> Path:

@@ -134,7 +134,8 @@ def write_report(path: str | Path, report: dict) -> None:
 
 
 def camera_entries(models: Sequence[Model], before: Sequence[Model] | None, calibrated: bool) -> list[dict]:
-    """One entry per registered image of each model: name, P, P_before_ba (and R, center, center_before_ba)."""
+    """One entry per registered image of each model: name, P, P_before_ba (and R, center, center_before_ba, K, and
+    radial_k where bundle adjustment refined the lens)."""
     before = models if before is None else before
     if len(before) != len(models):
         raise ValueError("need one before-BA model per model")
@@ -148,6 +149,8 @@ def camera_entries(models: Sequence[Model], before: Sequence[Model] | None, cali
                 e["center_before_ba"] = b.C[i] if b.C is not None else m.C[i]
             if m.metric and m.K is not None:
                 e["K"] = m.K[i]
+                if m.info.get("radial") is not None:  # COLMAP's SIMPLE_RADIAL: x_d = x (1 + k |x|^2), normalised
+                    e["radial_k"] = float(m.info["radial"][i])
             if len(models) > 1:
                 e["model"] = k
             out.append(e)

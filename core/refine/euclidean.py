@@ -12,6 +12,7 @@ cancellation token, which a watcher thread trips when `cancel()` says so
 from __future__ import annotations
 
 import threading
+from dataclasses import replace
 
 import numpy as np
 
@@ -56,13 +57,18 @@ def _run_cancellable(solve, token, cancel) -> None:
 
 def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool | None = None,
                   loss: str = "cauchy", loss_scale_px: float = 1.0, max_iterations: int = 100,
-                  refine_principal_point: bool = False, num_threads: int = -1, cancel=None) -> Model:
+                  refine_principal_point: bool = False, radial: bool = False, num_threads: int = -1,
+                  cancel=None) -> Model:
     """The refined copy of a metric `model`: K (if asked), R, C, P and points.
 
     `shared_focal` (default: when every registered image has the same K)
-    refines one focal length for all images, else one per image. `cancel()`
-    is polled every 0.1 s while Ceres runs and stops it (raising Cancelled).
-    `info["bundle_adjustment"]` records the errors before and after.
+    refines one focal length for all images, else one per image. `radial`
+    refines a lens's radial term too (COLMAP's SIMPLE_RADIAL: one focal
+    length, square pixels, one k), starting from the model's own or 0: a
+    real lens's distortion would otherwise pull the focal length away from
+    the truth. `cancel()` is polled every 0.1 s while Ceres runs and stops
+    it (raising Cancelled). `info["bundle_adjustment"]` records the errors
+    before and after.
     """
     import pycolmap
 
@@ -73,6 +79,8 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
         raise ReconstructionError("bundle adjustment needs at least two registered cameras")
     if shared_focal is None:
         shared_focal = bool(np.allclose(model.K[reg], model.K[reg[0]], rtol=1e-9, atol=1e-9))
+    if radial and model.info.get("radial") is None:
+        model = replace(model, info=dict(model.info, radial=np.zeros(model.n_images)))
     rec = to_pycolmap(model, shared_camera=shared_focal)
     if rec.num_points3D() == 0:
         raise ReconstructionError("bundle adjustment needs points seen by two registered cameras")
@@ -80,7 +88,7 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = bool(refine_focal)
     options.refine_principal_point = bool(refine_principal_point)
-    options.refine_extra_params = False
+    options.refine_extra_params = bool(radial)
     options.print_summary = False
     options.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, loss.upper())
     options.ceres.loss_function_scale = float(loss_scale_px)
@@ -98,6 +106,6 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
     out.info["bundle_adjustment"] = {
         "mean_reprojection_error_px_before": before, "mean_reprojection_error_px_after": after,
         "loss": loss, "loss_scale_px": loss_scale_px,
-        "refine_focal": bool(refine_focal), "shared_focal": bool(shared_focal),
+        "refine_focal": bool(refine_focal), "shared_focal": bool(shared_focal), "radial": bool(radial),
     }
     return out

@@ -207,3 +207,13 @@ def test_settings_panel_defaults_tooltips_and_round_trip(themed_app):
     s.calibration.setCurrentIndex(s.calibration.findData("none"))
     assert s.options().uncalibrated and s.options().focal is None
     assert "≈ 8.1°" in s.angle_deg.text()
+
+
+def test_focal_summary_says_where_the_focal_length_came_from():
+    from app.main_window import focal_summary
+
+    report = {"calibration_source": "EXIF focal length", "models": [
+        {"focal_px_median": 2990.9, "focal_prior_px": 2865.6, "focal_refined_in_ba": True},
+        {"focal_px_median": 707.0}, {}]}
+    assert focal_summary(report) == ("2991 px (refined in BA from EXIF focal length, 2866 px); 707 px (self-calibrated)")
+    assert focal_summary({"calibration_source": "none", "models": [{}]}) == "none (projective result)"

@@ -105,3 +105,58 @@ def test_per_image_focal_lengths():
     out = bundle_adjust(p, refine_focal=True, shared_focal=False)
     assert out.mean_reprojection_error() < 1e-3
     assert np.ptp(out.K[:, 0, 0]) > 0  # each image kept its own focal length
+
+
+def test_radial_lens_model_round_trips_to_machine_precision():
+    from core.geometry import radial_distort, radial_undistort
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-0.7, 0.7, size=(2000, 2))
+    for k in (-0.2, -0.05, 0.0, 0.1, 0.3):
+        np.testing.assert_allclose(radial_undistort(radial_distort(x, k), k), x, atol=1e-14)
+    # beyond the fold of a barrel lens (r = 1 / sqrt(-3k)) no undistorted point exists
+    assert np.isnan(radial_undistort(np.array([[2.0, 0.0]]), -0.3)).all()
+
+
+def _distorted(m, k):
+    """The model's observations as a lens with radial term k would record them (square pixels)."""
+    from core.io.colmap_model import _lens
+
+    xy = m.tracks.xy.copy()
+    for i in range(m.n_images):
+        seen = m.tracks.image == i
+        xy[seen] = _lens(xy[seen], m.K[i], k, distort=True)
+    return replace(m, tracks=replace(m.tracks, xy=xy))
+
+
+def test_a_distorted_lens_is_refined_with_its_focal_length():
+    """Issue 16: with a real lens's distortion, refining the focal length alone pulls it off; with the radial
+    term refined too, focal length and k come back (exact data, a 4 % wrong prior)."""
+    m, _ = _model(seed=4)
+    lens = _distorted(m, -0.12)
+    start = _perturb(lens, seed=5, focal=1.04)
+    pinhole = bundle_adjust(start, refine_focal=True)
+    radial = bundle_adjust(bundle_adjust(start, refine_focal=True, radial=True), refine_focal=True, radial=True)
+    f_true = m.K[0, 0, 0]
+    assert abs(pinhole.K[0, 0, 0] / f_true - 1) > 0.05 and pinhole.mean_reprojection_error() > 0.05  # 24 %, 0.09 px
+    assert radial.K[0, 0, 0] == pytest.approx(f_true, rel=1e-5)
+    assert radial.K[0, 0, 0] == radial.K[0, 1, 1]  # one focal length: square pixels
+    np.testing.assert_allclose(radial.info["radial"], -0.12, atol=1e-6)
+    assert radial.mean_reprojection_error() < 1e-4
+    np.testing.assert_allclose(radial.tracks.xy, m.tracks.xy, atol=1e-4)  # observations undistorted again
+
+
+def test_the_export_of_a_radial_model_is_read_back_with_its_lens(tmp_path):
+    import pycolmap
+
+    from core.io.colmap_model import write_sparse
+
+    m, _ = _model(seed=6)
+    out = bundle_adjust(bundle_adjust(_perturb(_distorted(m, -0.08), seed=7, focal=1.02), refine_focal=True,
+                                      radial=True), refine_focal=True, radial=True)
+    write_sparse(out, tmp_path / "sparse")
+    rec = pycolmap.Reconstruction(str(tmp_path / "sparse"))
+    cam = rec.cameras[1]
+    assert cam.model.name == "SIMPLE_RADIAL" and cam.params[3] == pytest.approx(-0.08, abs=1e-5)
+    rec.update_point_3d_errors()
+    assert rec.compute_mean_reprojection_error() < 1e-3  # COLMAP's own projection through the lens agrees
