@@ -81,6 +81,11 @@ class Result:
     options: PipelineOptions
     notes: list[str] = field(default_factory=list)
 
+    def __post_init__(self):
+        # refinement leaves out a model that is no reconstruction: pair each model with its own before BA
+        if len(self.models_before_ba) != len(self.models):
+            self.models_before_ba = [self.models_before_ba[m.info["part"]] for m in self.models]
+
     @property
     def calibrated(self) -> bool:
         return self.averaged.calibrated
@@ -350,8 +355,9 @@ def run_recovery(inputs: Inputs, averaged: Averaged, options: PipelineOptions, p
                             progress=_stage_progress(progress, "recovery"), cancel=cancel)
     if not models:
         raise ReconstructionError("no group of 3 or more cameras could be stitched together")
-    for m in models:  # what refinement needs to know of the calibration
+    for k, m in enumerate(models):  # what refinement needs to know: the calibration, and which part it is
         m.info["focal_prior"] = inputs.focal_prior
+        m.info["part"] = k
     return models
 
 
@@ -360,9 +366,13 @@ def run_recovery(inputs: Inputs, averaged: Averaged, options: PipelineOptions, p
 
 
 def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=None) -> tuple[list[Model], list[str]]:
-    """Bundle-adjust each model. Projective models are refined, upgraded to metric, then refined again."""
+    """Bundle-adjust each model. Projective models are refined, upgraded to metric, then refined again.
+
+    Then a camera that sees too few of its model's points is not registered, and a model left with fewer
+    than three cameras is left out (`refine.filtering`); when none is left, ReconstructionError.
+    """
     from .refine.euclidean import bundle_adjust
-    from .refine.filtering import clean
+    from .refine.filtering import MIN_MODEL_CAMERAS, clean, drop_weak_cameras, min_observations
 
     out, notes = [], []
     cameras = np.array([max(m.n_registered, 1) for m in models], float)
@@ -389,7 +399,17 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
             _span(progress, at(mid), at(1.0), f"{name}: bundle adjustment, round 2 of 2")
             m = bundle_adjust(clean(m, max_error_px=4.0), refine_focal=refine_focal, radial=radial, cancel=cancel)
             m = clean(m, max_error_px=4.0)
+        need = min_observations(focal_per_camera=refine_focal and not _shared_focal(m))
+        kept = drop_weak_cameras(m, need)
         _span(progress, at(1.0), at(1.0), f"{name}: done")
+        if kept.n_registered < MIN_MODEL_CAMERAS:
+            log.warning("%s is not a reconstruction: %d of its %d cameras see %d or more of its points", name,
+                        kept.n_registered, m.n_registered, need)
+            continue
+        if kept.n_registered < m.n_registered:
+            log.warning("%s: %d camera(s) see fewer than %d of its points and are not registered", name,
+                        m.n_registered - kept.n_registered, need)
+            m = clean(kept, max_error_px=4.0)
         if prior is not None and m.metric:
             m.info["focal"] = {"prior_px": prior, "final_px": _median_focal(m), "refined_in_ba": bool(
                 refine_focal and options.bundle_adjustment)}
@@ -400,7 +420,15 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
             notes.append(note)
             log.warning(note)
         out.append(m)
+    if not out:
+        raise ReconstructionError("nothing was reconstructed: no model kept three cameras that each see enough of "
+                                  "its points")
     return out, notes
+
+
+def _shared_focal(m: Model) -> bool:
+    reg = np.flatnonzero(m.registered)
+    return m.K is None or bool(np.allclose(m.K[reg], m.K[reg[0]], rtol=1e-9, atol=1e-9))
 
 
 def _span(progress, lo: float, hi: float, what: str):

@@ -73,7 +73,8 @@ def linea_on_graph(inputs, options, truth=None, refine: bool = True) -> dict:
         return {"error": f"{type(e).__name__}: {e}", "seconds": time.perf_counter() - t0, "registered_fraction": 0.0}
     seconds = time.perf_counter() - t0
     n = inputs.graph.n_images
-    m0, m1 = before[0], after[0]
+    m1 = after[0]
+    m0 = before[m1.info.get("part", 0)]  # refinement may leave out a model that is no reconstruction
     row = {"method_used": method, "seconds": seconds, "seconds_before_ba": t_solve,
            "registered_fraction": m1.n_registered / n, "n_models": len(after),
            "reprojection_px_before_ba": m0.mean_reprojection_error(),

@@ -77,6 +77,37 @@ def clean(model: Model, max_error_px: float = 4.0, min_angle_deg: float = 0.5, r
     return m
 
 
+# equations per unknown a camera needs before it counts as registered: each observation gives two
+# equations, a pose has 6 unknowns (7 with its own focal length), so 5x redundancy is 15 (18) observations
+CAMERA_REDUNDANCY = 5.0
+MIN_MODEL_CAMERAS = 3  # fewer cannot be told from a two-view reconstruction
+
+
+def min_observations(focal_per_camera: bool = False) -> int:
+    """Observations of model points a camera needs to be registered (see CAMERA_REDUNDANCY)."""
+    return int(np.ceil(CAMERA_REDUNDANCY * (7 if focal_per_camera else 6) / 2))
+
+
+def drop_weak_cameras(model: Model, min_obs: int) -> Model:
+    """`model` without the cameras that see fewer than `min_obs` of its points (each seen by two or more of the
+    cameras kept), repeated until every camera left passes: a camera held by a handful of observations is not
+    registered, however small their reprojection error."""
+    m = model
+    while True:
+        t = m.tracks
+        finite = np.all(np.isfinite(m.points), axis=1) if len(m.points) else np.zeros(0, bool)
+        seen = m.registered[t.image] & finite[t.track]
+        views = np.bincount(t.track[seen], minlength=t.n_tracks)
+        counts = np.bincount(t.image[seen & (views[t.track] >= 2)], minlength=m.n_images)
+        weak = m.registered & (counts < min_obs)
+        if not weak.any():
+            return m
+        P = m.P.copy()
+        P[weak] = np.nan
+        m = Model(m.names, m.sizes, m.registered & ~weak, P, m.points, m.tracks, K=m.K, R=m.R, C=m.C,
+                  colors=m.colors, metric=m.metric, info=m.info)
+
+
 def _keep_points(m: Model, good: np.ndarray) -> Model:
     return Model(m.names, m.sizes, m.registered, m.P, m.points[good], m.tracks.select(good), K=m.K, R=m.R, C=m.C,
                  colors=None if m.colors is None else m.colors[good], metric=m.metric, info=m.info)

@@ -1,0 +1,49 @@
+"""No hollow models: a camera held by a handful of observations is not registered, and a model without three
+such cameras is not a reconstruction, however small its reprojection error (issue 16 item 4)."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from core import pipeline
+from core.errors import ReconstructionError
+from core.geometry import projection_from_pose
+from core.graph.tracks import Tracks
+from core.model import Model
+from core.pipeline import PipelineOptions
+from core.refine.filtering import drop_weak_cameras, min_observations
+from core.synthetic import SceneOptions, make_scene
+
+
+def _model(n_points: int, n: int = 8, seed: int = 0) -> Model:
+    sc = make_scene(SceneOptions(layout="kitti", n_cameras=n, n_points=n_points, seed=seed))
+    x, vis = sc.project(), sc.visible
+    keep = vis.sum(axis=0) >= 2
+    vis, x, pts = vis[:, keep], x[:, keep], sc.points[keep]
+    track, image = np.nonzero(vis.T)
+    t = Tracks(track, image, np.zeros(len(track), int), x[image, track].copy(), vis.shape[1])
+    return Model([f"{i}.png" for i in range(n)], sc.sizes, np.ones(n, bool), projection_from_pose(sc.K, sc.R, sc.C),
+                 pts, t, K=sc.K.copy(), R=sc.R.copy(), C=sc.C.copy(), metric=True)
+
+
+def test_the_thresholds_come_from_the_degrees_of_freedom():
+    assert min_observations() == 15 and min_observations(focal_per_camera=True) == 18  # 5x the unknowns
+
+
+def test_a_camera_that_sees_too_few_points_is_not_registered():
+    m = _model(1500)
+    t = m.tracks
+    few = np.flatnonzero(t.image == 3)[10:]  # camera 3 keeps 10 observations
+    keep = np.setdiff1d(np.arange(len(t.track)), few)
+    m = replace(m, tracks=Tracks(t.track[keep], t.image[keep], t.keypoint[keep], t.xy[keep], t.n_tracks))
+    out = drop_weak_cameras(m, min_observations())
+    assert list(np.flatnonzero(~out.registered)) == [3] and np.isnan(out.P[3]).all()
+    assert drop_weak_cameras(out, min_observations()) is out  # the others see plenty: nothing more to drop
+
+
+def test_a_model_of_a_handful_of_points_is_no_reconstruction():
+    m = _model(12)  # a few points, seen by several cameras each: a tiny error, and nothing holding the cameras
+    assert m.mean_reprojection_error() < 1e-9
+    with pytest.raises(ReconstructionError, match="nothing was reconstructed"):
+        pipeline.refine([m], PipelineOptions())
