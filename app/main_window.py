@@ -483,6 +483,7 @@ class MainWindow(QMainWindow):
         log.info("done: %s, %d of %d cameras registered, %.3f px (%.3f px before BA), %s",
                  r["method"], r["n_registered"], r["n_images"], r["mean_reprojection_error_px"],
                  r["mean_reprojection_error_px_before_ba"], format_seconds(time.perf_counter() - self._run_t0))
+        log.info("focal length: %s", focal_summary(r))
         if result.notes:  # core has logged them as warnings already
             self.statusBar().showMessage("Note: " + "; ".join(result.notes), 15000)
         if self.project_dir is not None:
@@ -854,6 +855,21 @@ class MainWindow(QMainWindow):
         except Exception:
             pass
         super().closeEvent(e)
+
+
+def focal_summary(report: dict) -> str:
+    """The final focal length of each model and where it came from, from a run's report."""
+    parts = []
+    for m in report["models"]:
+        if "focal_px_median" not in m:
+            continue
+        if "focal_prior_px" in m:
+            how = "refined in BA from" if m["focal_refined_in_ba"] else "held at"
+            parts.append(f"{m['focal_px_median']:.0f} px ({how} {report['calibration_source']}, "
+                         f"{m['focal_prior_px']:.0f} px)")
+        else:
+            parts.append(f"{m['focal_px_median']:.0f} px (self-calibrated)")
+    return "; ".join(parts) or "none (projective result)"
 
 
 def _progress_name(run_stage: str) -> str:
