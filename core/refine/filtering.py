@@ -53,9 +53,10 @@ def clean(model: Model, max_error_px: float = 4.0, min_angle_deg: float = 0.5, r
         X = m.points
         err = observation_errors(m, X)
         ok = err <= max_error_px
-        if m.metric:
+        if m.metric:  # in front of the camera: for the observations that project at all
             Xh = np.c_[X, np.ones(len(X))]
-            ok &= depths(m.P, Xh, m.tracks.image, m.tracks.track) > 0
+            k = np.flatnonzero(ok)
+            ok[k] &= depths(m.P, Xh, m.tracks.image[k], m.tracks.track[k]) > 0
         t = m.tracks
         keep_obs = ok
         t2 = type(t)(t.track[keep_obs], t.image[keep_obs], t.keypoint[keep_obs], t.xy[keep_obs], t.n_tracks)
@@ -78,8 +79,10 @@ def clean(model: Model, max_error_px: float = 4.0, min_angle_deg: float = 0.5, r
 
 
 # equations per unknown a camera needs before it counts as registered: each observation gives two
-# equations, a pose has 6 unknowns (7 with its own focal length), so 5x redundancy is 15 (18) observations
-CAMERA_REDUNDANCY = 5.0
+# equations, a pose has 6 unknowns (7 with its own focal length), so 3x redundancy is 9 (11) observations:
+# enough for the residuals to say something about the pose. (5x left out two cameras of the Dino 319
+# track file that see 13 and 14 points and that the paper registers.)
+CAMERA_REDUNDANCY = 3.0
 MIN_MODEL_CAMERAS = 3  # fewer cannot be told from a two-view reconstruction
 
 

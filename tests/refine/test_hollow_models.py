@@ -28,13 +28,13 @@ def _model(n_points: int, n: int = 8, seed: int = 0) -> Model:
 
 
 def test_the_thresholds_come_from_the_degrees_of_freedom():
-    assert min_observations() == 15 and min_observations(focal_per_camera=True) == 18  # 5x the unknowns
+    assert min_observations() == 9 and min_observations(focal_per_camera=True) == 11  # 3x the unknowns
 
 
 def test_a_camera_that_sees_too_few_points_is_not_registered():
     m = _model(1500)
     t = m.tracks
-    few = np.flatnonzero(t.image == 3)[10:]  # camera 3 keeps 10 observations
+    few = np.flatnonzero(t.image == 3)[6:]  # camera 3 keeps 6 observations
     keep = np.setdiff1d(np.arange(len(t.track)), few)
     m = replace(m, tracks=Tracks(t.track[keep], t.image[keep], t.keypoint[keep], t.xy[keep], t.n_tracks))
     out = drop_weak_cameras(m, min_observations())
@@ -43,7 +43,7 @@ def test_a_camera_that_sees_too_few_points_is_not_registered():
 
 
 def test_a_model_of_a_handful_of_points_is_no_reconstruction():
-    m = _model(12)  # a few points, seen by several cameras each: a tiny error, and nothing holding the cameras
+    m = _model(7, n=10)  # the case: 10 cameras, 7 points, a tiny error, and nothing holding the cameras
     assert m.mean_reprojection_error() < 1e-9
     with pytest.raises(ReconstructionError, match="nothing was reconstructed"):
         pipeline.refine([m], PipelineOptions())
