@@ -402,6 +402,10 @@ class MainWindow(QMainWindow):
             self.error("Check the settings", str(e))
             return False
         start = first_stage_to_run(self.result, self.result_path, self.input_path, options)
+        if start is None:
+            log.info("nothing changed since the last run: the result shown is up to date")
+            self.statusBar().showMessage("Nothing changed since the last run: the result shown is up to date", 6000)
+            return False
         self.work_dir.mkdir(parents=True, exist_ok=True)
         req = RunRequest(self.input_path, options, self.work_dir / CACHE_FILES[0],
                          self.result if start != "input" else None, start, self.ba_in_subprocess)
@@ -620,7 +624,8 @@ class MainWindow(QMainWindow):
                 start = first_stage_to_run(self.result, self.result_path, self.input_path, self.settings.options())
             except (InputError, ValueError):
                 return
-            self.act_run.setToolTip(f"Run the pipeline from {LABELS.get(_progress_name(start), start).lower()} "
+            self.act_run.setToolTip("Nothing changed since the last run" if start is None else
+                                    f"Run the pipeline from {LABELS.get(_progress_name(start), start).lower()} "
                                     "(earlier stages are unchanged)")
 
     # ------------------------------------------------------------------ projects

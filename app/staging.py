@@ -39,8 +39,8 @@ def _solver_key(o: PipelineOptions):
     return (o.solver, o.seed)
 
 
-def first_stage_to_run(previous, previous_path, path, options: PipelineOptions) -> str:
-    """The first of RUN_STAGES whose output the previous result cannot provide."""
+def first_stage_to_run(previous, previous_path, path, options: PipelineOptions) -> str | None:
+    """The first of RUN_STAGES whose output the previous result cannot provide; None when it provides all."""
     if previous is None or previous_path is None:
         return "input"
     old = previous.options
@@ -50,6 +50,6 @@ def first_stage_to_run(previous, previous_path, path, options: PipelineOptions) 
         return "cover"
     if _solver_key(old) != _solver_key(options):
         return "averaging"
-    if old.bundle_adjustment != options.bundle_adjustment:
+    if (old.bundle_adjustment, old.refine_focal) != (options.bundle_adjustment, options.refine_focal):
         return "refine"
-    return "cover"  # same settings: solve again, but never match again
+    return None  # the same settings: the result is up to date

@@ -102,7 +102,9 @@ def test_first_stage_to_run(mixed):
     assert first_stage_to_run(None, None, path, o) == "input"
     assert first_stage_to_run(r, path, Path("elsewhere"), o) == "input"
     assert first_stage_to_run(r, path, path, replace(o, frontend=replace(o.frontend, overlap=3))) == "input"
-    assert first_stage_to_run(r, path, path, replace(o, frontend=replace(o.frontend, threads=7))) == "cover"
+    assert first_stage_to_run(r, path, path, o) is None  # nothing changed: nothing to run (issue 18 item 10)
+    assert first_stage_to_run(r, path, path, replace(o, frontend=replace(o.frontend, threads=7))) is None
+    assert first_stage_to_run(r, path, path, replace(o, refine_focal="off")) == "refine"
     cov = replace(o.solver.cover, epipole_threshold=0.05)
     assert first_stage_to_run(r, path, path, replace(o, solver=replace(o.solver, cover=cov))) == "cover"
     assert first_stage_to_run(r, path, path, replace(o, method="r4")) == "cover"

@@ -40,6 +40,9 @@ def test_save_and_reopen_shows_the_last_result_without_recomputing(finished, tmp
         assert w.settings.options().method == "vc"
         assert w.project_dir == folder.resolve() and w.work_dir == folder.resolve()
         assert all(row.state == "done" for row in w.progress_panel.rows.values())
+        # Run with nothing changed recomputes nothing, and says so (issue 18 item 10)
+        assert not w.run() and not w.is_running() and w.result is r
+        assert "nothing changed since the last run" in w.log_panel.plain_text()
         # a rerun after changing a collinearity threshold starts at the cover: no matching again
         o = w.settings.options()
         o2 = replace(o, solver=replace(o.solver, cover=replace(o.solver.cover, angle_cos_threshold=0.99)))
