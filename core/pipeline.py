@@ -410,11 +410,12 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
             log.warning("%s: %d camera(s) see fewer than %d of its points and are not registered", name,
                         m.n_registered - kept.n_registered, need)
             m = clean(kept, max_error_px=4.0)
-        if prior is not None and m.metric:
-            m.info["focal"] = {"prior_px": prior, "final_px": _median_focal(m), "refined_in_ba": bool(
-                refine_focal and options.bundle_adjustment)}
+        if prior is not None and m.metric:  # a copy of info: without BA, m is still the model before BA
+            focal = {"prior_px": prior, "final_px": _median_focal(m),
+                     "refined_in_ba": bool(refine_focal and options.bundle_adjustment)}
             if m.info.get("radial") is not None:
-                m.info["focal"]["radial_k"] = float(np.median(np.asarray(m.info["radial"])[m.registered]))
+                focal["radial_k"] = float(np.median(np.asarray(m.info["radial"])[m.registered]))
+            m = replace(m, info=dict(m.info, focal=focal))
         note = focal_warning(m)
         if note:
             notes.append(note)
@@ -428,7 +429,7 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
 
 def _shared_focal(m: Model) -> bool:
     reg = np.flatnonzero(m.registered)
-    return m.K is None or bool(np.allclose(m.K[reg], m.K[reg[0]], rtol=1e-9, atol=1e-9))
+    return m.K is None or len(reg) == 0 or bool(np.allclose(m.K[reg], m.K[reg[0]], rtol=1e-9, atol=1e-9))
 
 
 def _span(progress, lo: float, hi: float, what: str):

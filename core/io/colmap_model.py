@@ -6,8 +6,9 @@ observations of every track as the image's points2D, and the points with
 their colours. A model with a radial lens term (`info["radial"]`, one k per
 image, from a bundle adjustment that refined it) has SIMPLE_RADIAL cameras:
 its tracks hold undistorted pixels, so that every other stage stays
-pinhole, and its points2D are the observations distorted again. `write_sparse` writes COLMAP binary (cameras.bin, images.bin,
-points3D.bin, plus rigs.bin and frames.bin, which COLMAP 3.8 ignores).
+pinhole, and its points2D are the observations distorted again.
+`write_sparse` writes COLMAP binary (cameras.bin, images.bin, points3D.bin,
+plus rigs.bin and frames.bin, which COLMAP 3.8 ignores).
 
 Point and camera ids: image i is id i+1, track t is point3D id t+1, so a
 refined reconstruction maps straight back onto the Model.
