@@ -27,11 +27,10 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from PySide6.QtCore import QEventLoop, Qt, QTimer, Signal
-from PySide6.QtGui import QAction, QImage, QKeySequence
-from PySide6.QtWidgets import (QApplication, QDockWidget, QFileDialog, QLabel, QMainWindow, QMessageBox, QSizePolicy,
-                               QSplitter,
-                               QToolButton, QVBoxLayout, QWidget)
+from PySide6.QtCore import QEventLoop, QRectF, Qt, QTimer, Signal
+from PySide6.QtGui import QAction, QColor, QImage, QKeySequence, QPainter
+from PySide6.QtWidgets import (QApplication, QDockWidget, QFileDialog, QInputDialog, QLabel, QMainWindow, QMessageBox,
+                               QSizePolicy, QSplitter, QToolButton, QVBoxLayout, QWidget)
 
 from core import __version__
 from core.errors import InputError
@@ -44,6 +43,7 @@ from .dialogs.output_folder import choose_output_folder
 from .icons import qicon
 from .log_panel import LogPanel
 from .progress_panel import ProgressPanel, format_seconds
+from .scene_build import render_png
 from .screen import fit_to_screen
 from .selection import Selection
 from .settings_panel import SettingsPanel
@@ -743,18 +743,34 @@ class MainWindow(QMainWindow):
         self.statusBar().showMessage(done, 5000)
         return True
 
-    def export_pngs(self, folder=None) -> list[Path]:
+    def export_pngs(self, folder=None, size: tuple[int, int] | None = None) -> list[Path]:
+        """window.png (a screenshot of the window) and graph.png, cover.png, scene.png: each view's own
+        content rendered at `size` (asked for when not given), without the controls around it."""
         folder = folder or self._ask_output_folder("Save PNGs of the views into folder")
         if not folder:
             return []
+        if size is None:
+            text, ok = QInputDialog.getText(self, "PNG size", "Width × height of each view's PNG, in pixels:",
+                                            text="1600x1000")
+            if not ok:
+                return []
+            size = _parse_size(text)
+            if size is None:
+                self.error("Export failed", f"{text!r} is not a size: give width x height, e.g. 1600x1000")
+                return []
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         out = []
         try:
-            for name, fn in (("window", self.grab_window), ("graph", lambda: self.grab_view("graph")),
-                             ("cover", lambda: self.grab_view("cover")), ("scene", lambda: self.grab_view("scene"))):
+            for name, fn in (("window", self.grab_window), ("graph", lambda: self.render_view("graph", size)),
+                             ("cover", lambda: self.render_view("cover", size)), ("scene", None)):
                 p = folder / f"{name}.png"
-                if not fn().save(str(p)):
+                if fn is None:  # the 3D view off screen, from where the user looks at it
+                    if self.result is None:
+                        continue
+                    render_png(self.result, p, self.scene_view.model_box.currentData() or 0, size,
+                               self.scene_view.options(), self.selection.camera, self.scene_view.plotter.camera_position)
+                elif not fn().save(str(p)):
                     raise OSError(f"cannot write {p}")
                 out.append(p)
         except OSError as e:
@@ -762,6 +778,19 @@ class MainWindow(QMainWindow):
             return out
         log.info("PNGs written to %s", folder)
         return out
+
+    def render_view(self, name: str, size: tuple[int, int]) -> QImage:
+        """The graph or cover view's drawing (all of it, not the part on screen) in an image of `size`."""
+        canvas = self.views[name].canvas
+        image = QImage(int(size[0]), int(size[1]), QImage.Format_ARGB32)
+        image.fill(QColor(style.BACKGROUND))
+        painter = QPainter(image)
+        painter.setRenderHint(QPainter.Antialiasing)
+        source = canvas.scene().itemsBoundingRect()
+        pad = 0.04 * max(source.width(), source.height(), 1.0)
+        canvas.scene().render(painter, QRectF(image.rect()), source.adjusted(-pad, -pad, pad, pad), Qt.KeepAspectRatio)
+        painter.end()
+        return image
 
     def grab_view(self, name: str) -> QImage:
         """A view panel (header, legend and canvas) as an image; the 3D canvas via its GL framebuffer."""
@@ -862,6 +891,15 @@ class MainWindow(QMainWindow):
         super().closeEvent(e)
 
 
+def _parse_size(text: str) -> tuple[int, int] | None:
+    """(width, height) from "1600x1000" (or 1600×1000); None unless both are whole numbers of 16 or more."""
+    parts = text.lower().replace("×", "x").split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        return None
+    w, h = (int(p) for p in parts)
+    return (w, h) if min(w, h) >= 16 else None
+
+
 def focal_summary(report: dict) -> str:
     """The final focal length of each model and where it came from, from a run's report."""
     parts = []
@@ -893,7 +931,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--screenshot", metavar="PNG", help="save a screenshot of the whole window (after --run)")
     p.add_argument("--screenshot-inspector", metavar="PNG", help="open the triplet inspector and save a screenshot of it")
     p.add_argument("--screenshot-3d", metavar="PNG", help="save a screenshot of the 3D view")
-    p.add_argument("--screenshot-views", metavar="DIR", help="save window.png, graph.png, cover.png and scene.png here")
+    p.add_argument("--screenshot-views", metavar="DIR",
+                   help="save window.png, and graph.png, cover.png and scene.png at 1600x1000, here")
     p.add_argument("--triplet", type=int, help="triplet for --screenshot-inspector (default: the first collinear one with a virtual camera)")
     p.add_argument("--select", type=int, metavar="CAMERA", help="select this camera before the screenshots")
     p.add_argument("--size", help="window size WxH (default 1600x1000, or less to fit the screen)")
@@ -982,7 +1021,7 @@ def take_screenshots(window: MainWindow, a) -> list[str]:
         window.maximise_view(None)
         wait_until(lambda: False, 0.2, app)
     if a.screenshot_views:
-        out.extend(str(p) for p in window.export_pngs(a.screenshot_views))
+        out.extend(str(p) for p in window.export_pngs(a.screenshot_views, size=(1600, 1000)))
     if a.screenshot_inspector and window.result is not None:
         k = a.triplet
         if k is None:

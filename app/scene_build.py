@@ -367,8 +367,9 @@ class SceneBuilder:
 
 
 def render_png(result, path, model_index: int = 0, size=(1400, 900), options: SceneOptions | None = None,
-               camera: int | None = None) -> str:
-    """The 3D scene of a result as a PNG, off screen (no display needed)."""
+               camera: int | None = None, camera_position=None) -> str:
+    """The 3D scene of a result as a PNG, off screen (no display needed); framed by Reset view, or seen from
+    `camera_position` (a pyvista camera position, e.g. the 3D view's)."""
     import pyvista as pv
 
     p = pv.Plotter(off_screen=True, window_size=list(size))
@@ -377,6 +378,9 @@ def render_png(result, path, model_index: int = 0, size=(1400, 900), options: Sc
         b.build(scene_data(result, model_index), options)
         if camera is not None:
             b.set_selection(camera)
+        if camera_position is not None:
+            p.camera_position = camera_position
+            p.renderer.ResetCameraClippingRange()
         p.screenshot(str(path))
     finally:
         p.close()

@@ -90,10 +90,12 @@ def test_export_colmap_ply_full_and_pngs(finished, tmp_path):
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["method"] == "vc" and report["n_registered"] == 6
     assert (tmp_path / "out" / "database.db").is_file()  # the cache travels with the output
-    pngs = w.export_pngs(str(tmp_path / "png"))
+    pngs = w.export_pngs(str(tmp_path / "png"), size=(1200, 700))
     assert [p.name for p in pngs] == ["window.png", "graph.png", "cover.png", "scene.png"]
     for p in pngs:
         assert pixel_std(QImage(str(p))) > 4, p
+    # issue 18 item 10: each view is rendered itself at the size asked for, not grabbed with its controls
+    assert all(QImage(str(p)).size().toTuple() == (1200, 700) for p in pngs[1:])
     # exports never overwrite: a non-empty folder is refused with a message
     assert not w.export_colmap(str(tmp_path / "colmap"))
     assert "not empty" in w.message_boxes[-1].text()
@@ -109,8 +111,10 @@ def test_menu_actions_reach_their_dialogs(finished, tmp_path):
     w = finished
     saved = (w.project_dir, w.work_dir)
     out = tmp_path / "menu-png"
-    with mock.patch("app.main_window.choose_output_folder", return_value=out):
+    with (mock.patch("app.main_window.choose_output_folder", return_value=out),
+          mock.patch("app.main_window.QInputDialog.getText", return_value=("800x600", True))):
         w.act_export_png.trigger()
+    assert QImage(str(out / "cover.png")).size().toTuple() == (800, 600)
     assert sorted(p.name for p in out.iterdir()) == ["cover.png", "graph.png", "scene.png", "window.png"]
     with mock.patch.object(QFileDialog, "getSaveFileName", return_value=(str(tmp_path / "menu.ply"), "")):
         w.act_export_ply.trigger()
