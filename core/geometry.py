@@ -104,7 +104,6 @@ def camera_centre(P: np.ndarray) -> np.ndarray:
     return vt[..., -1, :]
 
 
-
 def radial_distort(x: np.ndarray, k: np.ndarray | float) -> np.ndarray:
     """COLMAP's SIMPLE_RADIAL lens: normalised points x (..., 2) to x (1 + k |x|^2)."""
     k = np.asarray(k, float)[..., None]

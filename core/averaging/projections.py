@@ -12,8 +12,13 @@ from ..geometry import essential_rotations, project_to_so3, skew, vex
 from .nview import triplet_upper_blocks
 
 
+def _T(M: np.ndarray) -> np.ndarray:
+    """The transpose of each matrix of a stack."""
+    return np.swapaxes(M, -1, -2)
+
+
 def _sym(Z: np.ndarray) -> np.ndarray:
-    return 0.5 * (Z + np.swapaxes(Z, -1, -2))
+    return 0.5 * (Z + _T(Z))
 
 
 def project_rank(Z: np.ndarray, rank: int) -> np.ndarray:
@@ -78,7 +83,6 @@ def triplet_rotations(B: np.ndarray, reference: np.ndarray | None = None) -> np.
     to the branch it started on. The rotations then spread the closure error
     over the three blocks (one chordal round).
     """
-    T = lambda M: np.swapaxes(M, -1, -2)
     cand = essential_rotations(B)[0]  # (m, 3, 2, 3, 3)
     r = np.arange(len(B))
     if reference is None:
@@ -86,12 +90,12 @@ def triplet_rotations(B: np.ndarray, reference: np.ndarray | None = None) -> np.
         gap = np.linalg.norm(ab[:, :, None, None] @ bc[:, None, None, :] - ac[:, None, :, None], axis=(-2, -1))
         pick = np.stack(np.unravel_index(gap.reshape(len(B), -1).argmin(axis=1), (2, 2, 2)), axis=1)
     else:
-        rel = np.stack([reference[:, p] @ T(reference[:, q]) for p, q in _PAIRS], axis=1)  # (m, 3, 3, 3)
+        rel = np.stack([reference[:, p] @ _T(reference[:, q]) for p, q in _PAIRS], axis=1)  # (m, 3, 3, 3)
         pick = np.linalg.norm(cand - rel[:, :, None], axis=(-2, -1)).argmin(axis=2)
     Rab, Rac, Rbc = (cand[r, b, pick[:, b]] for b in range(3))
-    Rb = T(Rab)
-    Rc = project_to_so3(T(Rac) + T(Rbc) @ Rb)
-    Rb = project_to_so3(T(Rab) + Rbc @ Rc)
+    Rb = _T(Rab)
+    Rc = project_to_so3(_T(Rac) + _T(Rbc) @ Rb)
+    Rb = project_to_so3(_T(Rab) + Rbc @ Rc)
     return np.stack([np.repeat(np.eye(3)[None], len(B), 0), Rb, Rc], axis=1)
 
 
@@ -104,9 +108,8 @@ def triangle_norms(Z: np.ndarray) -> np.ndarray:
     """
     B = triplet_upper_blocks(Z)
     R = triplet_rotations(B)
-    T = lambda M: np.swapaxes(M, -1, -2)
-    d = np.stack([vex(T(R[:, 0]) @ B[:, 0] @ R[:, 1]), vex(T(R[:, 0]) @ B[:, 1] @ R[:, 2]),
-                  vex(T(R[:, 1]) @ B[:, 2] @ R[:, 2])], axis=1)
+    d = np.stack([vex(_T(R[:, 0]) @ B[:, 0] @ R[:, 1]), vex(_T(R[:, 0]) @ B[:, 1] @ R[:, 2]),
+                  vex(_T(R[:, 1]) @ B[:, 2] @ R[:, 2])], axis=1)
     d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-300)
     _, _, vt = np.linalg.svd(np.stack([d[:, 0], -d[:, 1], d[:, 2]], axis=2))  # ab - ac + bc = 0
     return np.abs(vt[:, -1])
@@ -132,19 +135,18 @@ def project_consistent_essential(Z: np.ndarray, block_weights: np.ndarray | None
         return Z
     B = triplet_upper_blocks(Z)
     R = triplet_rotations(B, reference)
-    T = lambda M: np.swapaxes(M, -1, -2)
     # column k of block pq: vec(R_p [e_k]x R_q^T), since E_pq is linear in C_p - C_q
-    W = [(R[:, p, None] @ _GENERATORS @ T(R[:, q, None])).reshape(m, 3, 9) for p, q in _PAIRS]
+    W = [(R[:, p, None] @ _GENERATORS @ _T(R[:, q, None])).reshape(m, 3, 9) for p, q in _PAIRS]
     A = np.zeros((m, 3, 9, 6))  # rows: blocks ab, ac, bc; columns: C_b, C_c (C_a = 0)
-    A[:, 0, :, 0:3] = -T(W[0])
-    A[:, 1, :, 3:6] = -T(W[1])
-    A[:, 2, :, 0:3] = T(W[2])
-    A[:, 2, :, 3:6] = -T(W[2])
+    A[:, 0, :, 0:3] = -_T(W[0])
+    A[:, 1, :, 3:6] = -_T(W[1])
+    A[:, 2, :, 0:3] = _T(W[2])
+    A[:, 2, :, 3:6] = -_T(W[2])
     z = B.reshape(m, 3, 9)
     wb = np.ones((m, 3)) if block_weights is None else block_weights
     Aw = (A * wb[:, :, None, None]).reshape(m, 27, 6)
-    N = T(Aw) @ A.reshape(m, 27, 6)
-    g = (T(A) @ (z * wb[:, :, None])[..., None])[..., 0]  # (m, 3 blocks, 6): A^T W z split by block
+    N = _T(Aw) @ A.reshape(m, 27, 6)
+    g = (_T(A) @ (z * wb[:, :, None])[..., None])[..., 0]  # (m, 3 blocks, 6): A^T W z split by block
     rhs = np.einsum("sb,mbc->msc", _SIGNS, g)  # (m, 4, 6)
     C = np.linalg.solve(N[:, None], rhs[..., None])[..., 0]
     gain = np.einsum("msc,msc->ms", rhs, C)  # weighted ||fit||^2 of each sign pattern
@@ -166,5 +168,4 @@ PROJECTIONS = {
     "signature22": lambda Z: project_signature(Z, 2, 2),
     "essential6": lambda Z: project_paired(Z, 3),
     "essential4": lambda Z: project_paired(Z, 2),
-    "consistent_essential": project_consistent_essential,
 }
