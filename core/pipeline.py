@@ -150,10 +150,9 @@ def _registered(models, n):
 def _focal_info(m: Model) -> dict:
     if m.K is None or not m.metric:
         return {}
-    f = 0.5 * (m.K[m.registered, 0, 0] + m.K[m.registered, 1, 1])
-    if not len(f):
+    if not m.registered.any():
         return {}
-    out = {"focal_px_median": float(np.median(f))}
+    out = {"focal_px_median": _median_focal(m)}
     if m.info.get("focal"):  # a metric input's focal length: its prior, and whether BA refined it
         out.update(focal_prior_px=m.info["focal"]["prior_px"], focal_refined_in_ba=m.info["focal"]["refined_in_ba"],
                    lens="SIMPLE_RADIAL" if "radial_k" in m.info["focal"] else "PINHOLE")
@@ -371,7 +370,7 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
     Then a camera that sees too few of its model's points is not registered, and a model left with fewer
     than three cameras is left out (`refine.filtering`); when none is left, ReconstructionError.
     """
-    from .refine.euclidean import bundle_adjust
+    from .refine.euclidean import bundle_adjust, shares_intrinsics
     from .refine.filtering import MIN_MODEL_CAMERAS, clean, drop_weak_cameras, min_observations
 
     out, notes = [], []
@@ -399,7 +398,7 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
             _span(progress, at(mid), at(1.0), f"{name}: bundle adjustment, round 2 of 2")
             m = bundle_adjust(clean(m, max_error_px=4.0), refine_focal=refine_focal, radial=radial, cancel=cancel)
             m = clean(m, max_error_px=4.0)
-        need = min_observations(focal_per_camera=refine_focal and not _shared_focal(m))
+        need = min_observations(focal_per_camera=refine_focal and not shares_intrinsics(m))
         kept = drop_weak_cameras(m, need)
         _span(progress, at(1.0), at(1.0), f"{name}: done")
         if kept.n_registered < MIN_MODEL_CAMERAS:
@@ -425,11 +424,6 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
         raise ReconstructionError("nothing was reconstructed: no model kept three cameras that each see enough of "
                                   "its points")
     return out, notes
-
-
-def _shared_focal(m: Model) -> bool:
-    reg = np.flatnonzero(m.registered)
-    return m.K is None or len(reg) == 0 or bool(np.allclose(m.K[reg], m.K[reg[0]], rtol=1e-9, atol=1e-9))
 
 
 def _span(progress, lo: float, hi: float, what: str):

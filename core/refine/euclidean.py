@@ -55,6 +55,12 @@ def _run_cancellable(solve, token, cancel) -> None:
         raise failure[0]
 
 
+def shares_intrinsics(model: Model) -> bool:
+    """Every registered image has the same K (then one camera, and one focal length, serves them all)."""
+    reg = np.flatnonzero(model.registered)
+    return model.K is None or len(reg) == 0 or bool(np.allclose(model.K[reg], model.K[reg[0]], rtol=1e-9, atol=1e-9))
+
+
 def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool | None = None,
                   loss: str = "cauchy", loss_scale_px: float = 1.0, max_iterations: int = 100,
                   refine_principal_point: bool = False, radial: bool = False, num_threads: int = -1,
@@ -78,7 +84,7 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
     if len(reg) < 2:
         raise ReconstructionError("bundle adjustment needs at least two registered cameras")
     if shared_focal is None:
-        shared_focal = bool(np.allclose(model.K[reg], model.K[reg[0]], rtol=1e-9, atol=1e-9))
+        shared_focal = shares_intrinsics(model)
     if radial and model.info.get("radial") is None:
         model = replace(model, info=dict(model.info, radial=np.zeros(model.n_images)))
     rec = to_pycolmap(model, shared_camera=shared_focal)

@@ -10,6 +10,8 @@ or at infinity can otherwise make it thousands of pixels.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from ..model import Model
@@ -107,8 +109,7 @@ def drop_weak_cameras(model: Model, min_obs: int) -> Model:
             return m
         P = m.P.copy()
         P[weak] = np.nan
-        m = Model(m.names, m.sizes, m.registered & ~weak, P, m.points, m.tracks, K=m.K, R=m.R, C=m.C,
-                  colors=m.colors, metric=m.metric, info=m.info)
+        m = replace(m, registered=m.registered & ~weak, P=P)
 
 
 def _keep_points(m: Model, good: np.ndarray) -> Model:
