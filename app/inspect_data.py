@@ -9,10 +9,11 @@ consistent between the graph, the cover, the 3D scene and the inspector.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from core import pipeline
 from core.averaging.nview import PairBlocks
 from core.averaging.virtual import choose_matches
 from core.geometry import homogeneous, skew
@@ -337,6 +338,11 @@ def _ratios_along_line(model, a: int, b: int, c: int, xs: np.ndarray) -> tuple[n
     return np.sum(p * q, axis=1) / base, np.sum(q * q, axis=1)
 
 
+def baseline_ratio(model, a: int, b: int, c: int) -> float:
+    """r = |C_b C_c| / |C_a C_b| in a metric model: where c sits on the line of a collinear triplet."""
+    return float(np.linalg.norm(model.C[c] - model.C[b]) / max(np.linalg.norm(model.C[b] - model.C[a]), 1e-300))
+
+
 def line_scale(result, info: TripletInfo) -> LineScale | None:
     """LineScale of a collinear triplet in its metric model (before BA if metric, else after); None if not placed."""
     if not info.collinear or info.match is None:
@@ -357,7 +363,7 @@ def line_scale(result, info: TripletInfo) -> LineScale | None:
         return None
     q1, med, q3 = np.percentile(num[ok] / den[ok], [25, 50, 75])
     n1, d1 = _ratios_along_line(model, a, b, c, info.match[None])
-    in_model = float(np.linalg.norm(model.C[c] - model.C[b]) / max(np.linalg.norm(model.C[b] - model.C[a]), 1e-300))
+    in_model = baseline_ratio(model, a, b, c)
     return LineScale(float(med), float(0.5 * (q3 - q1)), float(n1[0] / d1[0]), in_model,
                      int(ok.sum()), stage)
 
@@ -368,10 +374,6 @@ def models_without_virtual_cameras(result, cancel=None) -> list:
     Averaging and recovery run again (seconds on a few dozen cameras), so
     the caller runs this off the GUI thread; `cancel()` stops it.
     """
-    from dataclasses import replace
-
-    from core import pipeline
-
     o = result.options
     o = replace(o, solver=replace(o.solver, virtual_cameras="off"))
     averaged = pipeline.run_averaging(result.inputs, result.cover, o, cancel=cancel)
@@ -415,12 +417,11 @@ def virtual_effect(result, info: TripletInfo, without: list) -> VirtualEffect | 
     if not (w.metric and wo.metric and w.C is not None and wo.C is not None):
         return effect
     a, b, c = cams
-    ratio = lambda m: float(np.linalg.norm(m.C[c] - m.C[b]) / max(np.linalg.norm(m.C[b] - m.C[a]), 1e-300))  # noqa: E731
     both = np.flatnonzero(w.registered & wo.registered)
     s, A, tau = align_similarity(wo.R[both], wo.C[both], w.R[both], w.C[both])
     moved = np.linalg.norm(s * wo.C[cams] @ A.T + tau - w.C[cams], axis=1)
     turned = rotation_angle_deg(w.R[cams] @ A @ np.swapaxes(wo.R[cams], 1, 2))
-    effect.ratio = (ratio(w), ratio(wo))
+    effect.ratio = (baseline_ratio(w, a, b, c), baseline_ratio(wo, a, b, c))
     effect.centre_shift = float(moved.max() / max(np.linalg.norm(w.C[b] - w.C[a]), 1e-300))
     effect.rotation_shift_deg = float(turned.max())
     return effect
