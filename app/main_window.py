@@ -286,7 +286,10 @@ class MainWindow(QMainWindow):
         if self.headless:
             print(f"linea: {title}: {text}", file=sys.stderr)
             return None
-        box = QMessageBox(icon, title, text, QMessageBox.Ok, self)
+        return self._open_box(QMessageBox(icon, title, text, QMessageBox.Ok, self))
+
+    def _open_box(self, box: QMessageBox) -> QMessageBox:
+        """Open `box` window-modal, without blocking the event loop, listed in message_boxes while it is open."""
         box.setWindowModality(Qt.WindowModal)
         box.setAttribute(Qt.WA_DeleteOnClose)
         self.message_boxes.append(box)
@@ -371,6 +374,11 @@ class MainWindow(QMainWindow):
         raise InputError(f"{path.name}: Linea cannot open this type of file. Open a folder of images, a COLMAP "
                          "database (.db), a track file (.mat) or a Linea project folder.")
 
+    def _fresh_status(self) -> None:
+        """A new input: "Ready", and warnings counted from now on (the log keeps its lines)."""
+        self.log_panel.reset_counts()
+        self.stage_label.setText("Ready")
+
     def _set_input(self, path: Path, project_dir: Path | None):
         self.input_path = path.resolve()
         self.project_dir = project_dir
@@ -379,8 +387,7 @@ class MainWindow(QMainWindow):
             self._show_result(None)
         self.graph_view.canvas.set_placeholder(f"Viewing graph\n\n{path.name} is open: press Run.")
         self.progress_panel.reset()
-        self.log_panel.reset_counts()  # the counter is for the input that is open; its lines stay in the log
-        self.stage_label.setText("Ready")
+        self._fresh_status()
         self._set_running(False)
         self._update_title()
 
@@ -671,8 +678,7 @@ class MainWindow(QMainWindow):
             self.error("Cannot open the project", str(e))
             return False
         self.settings.set_options(p.options)
-        self.log_panel.reset_counts()
-        self.stage_label.setText("Ready")
+        self._fresh_status()
         self.input_path = p.input_path
         self.project_dir = self.work_dir = p.folder.resolve()
         self.unsaved = False
@@ -866,12 +872,8 @@ class MainWindow(QMainWindow):
                 box = QMessageBox(QMessageBox.Question, "Unsaved result",
                                   "The last reconstruction is in no project yet. Save it before quitting?",
                                   QMessageBox.Save | QMessageBox.Discard | QMessageBox.Cancel, self)
-                box.setWindowModality(Qt.WindowModal)
-                box.setAttribute(Qt.WA_DeleteOnClose)
-                self.message_boxes.append(box)
-                box.finished.connect(lambda _=None, b=box: self.message_boxes.remove(b) if b in self.message_boxes else None)
                 box.buttonClicked.connect(lambda button, b=box: self._answer_close(b.standardButton(button)))
-                box.open()
+                self._open_box(box)
             return
         for d in (self.match_viewer, self.inspector):  # the inspector may be computing on a thread of its own
             if d is not None:
