@@ -305,10 +305,9 @@ class SceneBuilder:
         fwd -= up * (fwd @ up)
         fwd /= max(np.linalg.norm(fwd), 1e-12)
         side = np.cross(fwd, up)
-        if len(d.points):
-            keep = d.near_points()
-            if keep.any():
-                centre = 0.5 * centre + 0.5 * np.median(d.points[keep], axis=0)
+        bulk = d.points[d.near_points()] if len(d.points) else np.zeros((0, 3))
+        if len(bulk):
+            centre = 0.5 * centre + 0.5 * np.median(bulk, axis=0)
         ext = d.radius()
         w, h = p.window_size
         if w > 1.2 * h:  # a wide view: from the side and above, the path runs across the picture
@@ -317,7 +316,6 @@ class SceneBuilder:
             eye = centre - 0.9 * ext * fwd + 1.1 * ext * up + 0.25 * ext * side
         # every camera (and virtual camera shown) and the bulk of the near points, not every stray point
         must = c if not (self.options.show_virtual and len(d.virtual_C)) else np.vstack([c, d.virtual_C])
-        bulk = d.points[d.near_points()] if len(d.points) else np.zeros((0, 3))
         cam = p.camera
         position, focal, view_up = frame(must, bulk, centre - eye, up, cam.GetViewAngle(), w / max(h, 1))
         cam.SetFocalPoint(*focal)

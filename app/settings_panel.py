@@ -23,6 +23,8 @@ from core.graph.cover import CoverOptions
 from core.pipeline import PipelineOptions
 from core.solver import VIRTUAL_CAMERAS
 
+from .views.panel import compact
+
 METHODS = [
     ("auto", "Auto", "Picks R4 when every candidate triplet is collinear, VC otherwise, and says why in the log."),
     ("vc", "VC: virtual cameras", "Keeps collinear triplets and gives each one a virtual camera off the line "
@@ -189,9 +191,7 @@ class SettingsPanel(QWidget):
 
         for w in (self.method, self.virtual, self.calibration, self.pairing):
             w.currentIndexChanged.connect(self._edited)
-            w.setMinimumContentsLength(8)  # they fill the column; the panel need not be as wide as the longest item
-            w.setSizeAdjustPolicy(QComboBox.SizeAdjustPolicy.AdjustToMinimumContentsLengthWithIcon)
-            w.setMinimumWidth(w.sizeHint().width())  # Qt's minimum size hint ignores that policy
+            compact(w, 8)  # they fill the column; the panel need not be as wide as the longest item
         for w in (self.overlap, self.threads, self.min_inliers, self.seed):
             w.valueChanged.connect(self._edited)
         for w in (self.focal, self.angle, self.epipole, self.max_error):

@@ -43,6 +43,13 @@ def swatch(color: str, size: int = 10) -> QPixmap:
     return pm
 
 
+def compact(combo, chars: int) -> None:
+    """A combo box as wide as `chars` characters (longer items are elided; its list shows them whole)."""
+    combo.setMinimumContentsLength(chars)
+    combo.setSizeAdjustPolicy(combo.SizeAdjustPolicy.AdjustToMinimumContentsLengthWithIcon)
+    combo.setMinimumWidth(combo.sizeHint().width())  # Qt's minimum size hint ignores that policy
+
+
 class ViewPanel(QFrame):
     """Header (title, subtitle, legend, tools, maximise) over a content widget."""
 
@@ -92,9 +99,7 @@ class ViewPanel(QFrame):
         self.header = header
         for t in tools:  # compact header tools, so three views fit side by side on a laptop screen
             if hasattr(t, "setMinimumContentsLength"):
-                t.setMinimumContentsLength(5)
-                t.setSizeAdjustPolicy(t.SizeAdjustPolicy.AdjustToMinimumContentsLengthWithIcon)
-                t.setMinimumWidth(t.sizeHint().width())  # Qt's minimum size hint ignores that policy
+                compact(t, 5)
         header.mouseDoubleClickEvent = lambda e: self.max_button.toggle()
 
     def _toggled(self, on: bool):
