@@ -434,29 +434,17 @@ def _solve_damped(st: _Structure, U, V, WoT, gc, gp, Dc, Dp, lam, glob=None):
     pa, pb = st.pair_a, st.pair_b
     blocks = [Z2.take(pa[s:t], axis=0).reshape(-1, pc).T @ Z2.take(pb[s:t], axis=0).reshape(-1, pc)
               for _i, _j, s, t in st.pairs]
-    if n * pc > DENSE_LIMIT:
-        return _solve_sparse(st, diag, blocks, rhs, gp, Li, WoT, glob, n, pc, pp, lam)
-    S = np.zeros((n * pc, n * pc))
-    for i in range(n):
-        S[i * pc:(i + 1) * pc, i * pc:(i + 1) * pc] = diag[i]
-    for (i, j, _s, _t), B in zip(st.pairs, blocks):
-        S[i * pc:(i + 1) * pc, j * pc:(j + 1) * pc] = -B
-        S[j * pc:(j + 1) * pc, i * pc:(i + 1) * pc] = -B.T
     b = rhs.ravel()
-    if glob is not None:
+    coupling = None
+    if glob is not None:  # the global parameters' rows of the reduced system
         ng = len(glob["g"])
         Zg = np.matmul(Li, glob["W"])  # L^-1 W_g^T per point, (N, pp, g)
-        Scg = glob["Ucg"] - st.per_camera(Zt, Zg[pt])
         z2 = Zg.reshape(-1, ng)
-        Sgg = glob["U"] + lam * np.diag(glob["D"]) - z2.T @ z2
-        S = np.block([[S, Scg.reshape(n * pc, ng)], [Scg.reshape(n * pc, ng).T, Sgg]])
-        b = np.concatenate([b, -glob["g"] + z2.T @ Ligp.ravel()])
-    try:
-        c = scipy.linalg.cho_factor(S, lower=True, check_finite=False)
-        x = scipy.linalg.cho_solve(c, b, check_finite=False)
-    except (np.linalg.LinAlgError, ValueError):
-        return None
-    if not np.all(np.isfinite(x)):
+        coupling = ((glob["Ucg"] - st.per_camera(Zt, Zg[pt])).reshape(n * pc, ng),
+                    glob["U"] + lam * np.diag(glob["D"]) - z2.T @ z2, -glob["g"] + z2.T @ Ligp.ravel())
+    solve = _solve_sparse if n * pc > DENSE_LIMIT else _solve_dense
+    x = solve(st, diag, blocks, b, coupling, n, pc)
+    if x is None or not np.all(np.isfinite(x)):
         return None
     dc = x[:n * pc].reshape(n, pc)
     t = -gp - _block_sums(st.by_pt, np.matmul(WoT, dc[cam][:, :, None])[:, :, 0])
@@ -471,21 +459,43 @@ def _solve_damped(st: _Structure, U, V, WoT, gc, gp, Dc, Dp, lam, glob=None):
 DENSE_LIMIT = 6000  # reduced systems larger than this are solved sparse (about 550 projective cameras)
 
 
-def _solve_sparse(st, diag, blocks, rhs, gp, Li, WoT, glob, n, pc, pp, lam):
+def _solve_dense(st, diag, blocks, b, coupling, n, pc):
+    """The reduced camera system (and the global parameters' rows) as one dense matrix, by Cholesky."""
+    S = np.zeros((n * pc, n * pc))
+    for i in range(n):
+        S[i * pc:(i + 1) * pc, i * pc:(i + 1) * pc] = diag[i]
+    for (i, j, _s, _t), B in zip(st.pairs, blocks):
+        S[i * pc:(i + 1) * pc, j * pc:(j + 1) * pc] = -B
+        S[j * pc:(j + 1) * pc, i * pc:(i + 1) * pc] = -B.T
+    if coupling is not None:
+        Scg, Sgg, bg = coupling
+        S = np.block([[S, Scg], [Scg.T, Sgg]])
+        b = np.concatenate([b, bg])
+    try:
+        c = scipy.linalg.cho_factor(S, lower=True, check_finite=False)
+        return scipy.linalg.cho_solve(c, b, check_finite=False)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+
+
+def _solve_sparse(st, diag, blocks, b, coupling, n, pc):
     """The reduced camera system as a sparse matrix (only camera pairs that share
     points have a block), factorised by SuperLU. For large scenes, where the
-    dense 11n x 11n system would not fit."""
+    dense 11n x 11n system would not fit.
+
+    The few global parameters (a shared focal length) couple every camera, so
+    they are not put into the sparse matrix: they are eliminated last, by the
+    Schur complement of the camera block, Sgg - Scg^T S^-1 Scg (one solve per
+    global parameter with the same factorisation).
+    """
     from scipy.sparse import coo_matrix
     from scipy.sparse.linalg import splu
 
-    if glob is not None:
-        raise NotImplementedError("global parameters with a sparse reduced system")
-    rows, cols, vals = [], [], []
     r0 = np.arange(pc)
-    for i in range(n):
-        rows.append(np.repeat(i * pc + r0, pc))
-        cols.append(np.tile(i * pc + r0, pc))
-        vals.append(diag[i].ravel())
+    at = (np.arange(n)[:, None] * pc + r0)  # (n, pc) the rows of each camera
+    rows = [np.repeat(at, pc, axis=1).ravel()]
+    cols = [np.tile(at, (1, pc)).ravel()]
+    vals = [diag.ravel()]
     for (i, j, _s, _t), B in zip(st.pairs, blocks):
         rr, cc = np.repeat(i * pc + r0, pc), np.tile(j * pc + r0, pc)
         rows += [rr, cc]
@@ -493,15 +503,18 @@ def _solve_sparse(st, diag, blocks, rhs, gp, Li, WoT, glob, n, pc, pp, lam):
         vals += [-B.ravel(), -B.ravel()]
     S = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n * pc, n * pc)).tocsc()
     try:
-        x = splu(S).solve(rhs.ravel())
-    except RuntimeError:
+        lu = splu(S)
+    except RuntimeError:  # SuperLU: a singular reduced system
         return None
-    if not np.all(np.isfinite(x)):
+    if coupling is None:
+        return lu.solve(b)
+    Scg, Sgg, bg = coupling
+    Y = lu.solve(np.asfortranarray(np.c_[b, Scg]))
+    try:
+        xg = np.linalg.solve(Sgg - Scg.T @ Y[:, 1:], bg - Scg.T @ Y[:, 0])
+    except np.linalg.LinAlgError:
         return None
-    dc = x.reshape(n, pc)
-    t = -gp - _block_sums(st.by_pt, np.matmul(WoT, dc[st.cam][:, :, None])[:, :, 0])
-    dp = np.matmul(np.swapaxes(Li, 1, 2), np.matmul(Li, t[:, :, None]))[:, :, 0]
-    return dc, dp, None
+    return np.concatenate([Y[:, 0] - Y[:, 1:] @ xg, xg])
 
 
 # ---------------------------------------------------------------------------

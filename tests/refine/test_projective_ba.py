@@ -220,7 +220,11 @@ def test_projective_jacobian_matches_finite_differences():
     np.testing.assert_allclose(Ja, Jn, atol=1e-5 * np.abs(Ja).max())
 
 
-def test_schur_step_equals_the_dense_damped_solve():
+@pytest.mark.parametrize("sparse", [False, True])
+def test_schur_step_equals_the_dense_damped_solve(sparse, monkeypatch):
+    """Both reduced-system solvers, the sparse one (large scenes) with the shared parameters too."""
+    if sparse:
+        monkeypatch.setattr(pr, "DENSE_LIMIT", 0)
     rng = np.random.default_rng(1)
     n_c, n_p, pc, pp, ng = 4, 6, 5, 3, 2
     cam = np.repeat(np.arange(n_c), n_p)
