@@ -26,7 +26,7 @@ from core.solver import VIRTUAL_CAMERAS
 from .views.panel import compact
 
 METHODS = [
-    ("auto", "Auto", "Picks R4 when every candidate triplet is collinear, VC otherwise, and says why in the log."),
+    ("auto", "Auto", "Picks R4 when the whole set of cameras is on one line, VC otherwise, and says why in the log."),
     ("vc", "VC: virtual cameras", "Keeps collinear triplets and gives each one a virtual camera off the line "
      "(paper §4.2), then averages in general position. Linea's method for mixed and forward motion."),
     ("r4", "R4: rank-4 averaging", "Averages consecutive triplets (i-1, i, i+1) with the rank-4 constraint of "

@@ -328,7 +328,7 @@ def make_cover(graph: ViewGraph, options: PipelineOptions, progress=None) -> tup
     method = options.method
     decision = {"picked": method, "reason": "set by the user, not picked by auto"}
     if method == "auto":
-        method, decision = choose_method(graph, options.solver.cover)
+        method, decision = choose_method(graph, options.solver.cover, options.seed)
     calibrated_path(graph, method)  # fails early when gesfm has no calibration
     cover = build_cover(graph, method, options.solver.cover, progress=_stage_progress(progress, "cover"))
     cover.decision = decision

@@ -21,10 +21,11 @@ from .errors import Cancelled, InputError, ReconstructionError
 from .geometry import projection_from_pose, unit_frobenius
 from .graph.collinearity import triplet_epipoles
 from .graph.cover import CoverOptions, TripletCover, build_cover, measure_triplets, spanning_tree_union, triangles
-from .graph.tracks import Tracks, triplet_correspondences
+from .graph.tracks import MIN_SHARED_POINTS, Tracks, tied_groups, triplet_correspondences
 from .graph.viewgraph import ViewGraph, pair_correspondences
 from .model import Model
 from .recovery.euclidean import relative_poses
+from .recovery.one_line import baseline_spread_deg
 from .recovery.positions import refine_positions
 from .recovery.rotations import average_rotations
 from .recovery.stitch import Stitched, group_median, stitch
@@ -114,8 +115,19 @@ def calibrated_path(graph: ViewGraph, method: str) -> bool:
     return graph.calibrated
 
 
-def choose_method(graph: ViewGraph, options: CoverOptions = CoverOptions()) -> tuple[str, dict]:
-    """`auto`: R4 when every candidate triplet is collinear, VC otherwise. Returns the pick and why."""
+def choose_method(graph: ViewGraph, options: CoverOptions = CoverOptions(), seed: int = 0) -> tuple[str, dict]:
+    """`auto`: R4 for uncalibrated input whose whole set of cameras is on one line, VC otherwise.
+
+    One line means every candidate triplet collinear, and the whole set held
+    to the triplets' own tolerance (their angle threshold): every camera's
+    baselines, by their median, within that angle of one axis
+    (`recovery/one_line.py`). Calibrated input always gets VC: with the
+    centres re-solved from the tracks R4 was never measured better there
+    (the same errors to four decimals on the synthetic line and KITTI
+    scenes, 3 seeds), and on a straight 300-camera KITTI window its one
+    chain of triplets drifted apart (161 of 300 registered, 38 m off; VC:
+    all, 0.10 m). Returns the pick and why.
+    """
     n = graph.n_images
     strong = graph.n_inliers >= options.min_inliers
     pairs = graph.pairs[strong]
@@ -126,14 +138,26 @@ def choose_method(graph: ViewGraph, options: CoverOptions = CoverOptions()) -> t
         raise ReconstructionError("the viewing graph has no triplet of mutually matched images")
     ratio, cos, col = measure_triplets(graph, cand, options)
     frac = float(col.mean())
-    method = "r4" if frac == 1.0 else "vc"
-    why = ("every candidate triplet is collinear" if method == "r4"
-           else f"{(~col).sum()} of {len(col)} candidate triplets are in general position")
+    limit = float(np.degrees(np.arccos(options.angle_cos_threshold)))
+    spread = baseline_spread_deg(graph, options.min_inliers, seed) if frac == 1.0 else None
+    one_line = frac == 1.0 and spread <= limit
+    method = "r4" if one_line and not graph.calibrated else "vc"
+    if frac < 1.0:
+        why = f"{(~col).sum()} of {len(col)} candidate triplets are in general position"
+    elif not one_line:
+        why = (f"every candidate triplet is collinear, but the cameras are not on one line: a camera's baselines are "
+               f"{spread:.1f} deg off the set's axis (an arc, a turn or a loop; R4 assumes one line)")
+    elif method == "vc":
+        why = (f"the cameras are on one line (every camera's baselines within {spread:.1f} deg of it), and the "
+               "input is calibrated: there VC is as accurate as R4 and holds long sequences, where R4 drifts")
+    else:
+        why = f"every candidate triplet is collinear, and every camera's baselines are within {spread:.1f} deg of one line"
     return method, {
         "picked": method, "reason": why, "candidate_triplets": int(len(cand)),
         "collinear_fraction": frac, "median_angle_cos": float(np.median(cos)),
-        "median_epipole_ratio": float(np.median(ratio)),
-        "thresholds": {"angle_cos": options.angle_cos_threshold, "epipole_ratio": options.epipole_threshold},
+        "median_epipole_ratio": float(np.median(ratio)), "baseline_spread_deg": spread, "one_line": bool(one_line),
+        "thresholds": {"angle_cos": options.angle_cos_threshold, "epipole_ratio": options.epipole_threshold,
+                       "baseline_spread_deg": limit},
     }
 
 
@@ -301,7 +325,8 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
     if pair_rotations is not None:
         def rotations(ids, R):
             return _averaged_rotations(ids, R, *pair_rotations)
-    parts = stitch(tc.triplets, Y.n, tc.quality, P=tc.P, R=tc.R, C=tc.C, min_cameras=1, rotations=rotations)
+    quality = np.where(_untied_triplets(graph, tracks, tc.triplets), np.inf, tc.quality)
+    parts = stitch(tc.triplets, Y.n, quality, P=tc.P, R=tc.R, C=tc.C, min_cameras=1, rotations=rotations)
     if timings is not None:
         timings["recovery"] = t1 - t0
         timings["stitching"] = time.perf_counter() - t1
@@ -314,6 +339,32 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
         shapes = (tc.triplets[part.triplets], tc.C[part.triplets]) if avg.calibrated and options.refine == "tracks" else None
         models.append(_model_from_part(graph, tracks, avg, part, real, shapes))
     return models
+
+
+def _untied_triplets(graph: ViewGraph, tracks: Tracks, triplets: np.ndarray) -> np.ndarray:
+    """The triplets (sorted, virtual nodes too) whose images shared points do not tie together (`tied_groups`).
+
+    A triplet recovered from its tensors alone can join cameras that no
+    point ties: bundle adjustment and the centre re-solve cannot hold such
+    groups together (their normal equations are singular), and a collinear
+    triplet without 3-view matches gives a scale of nothing. Left out of
+    stitching, such triplets let the groups come out as separate models;
+    the images tied to no other are named.
+    """
+    n = graph.n_images
+    label = tied_groups(tracks, n)
+    real = triplets < n
+    lab = np.where(real, label[np.where(real, triplets, 0)], -2)  # virtual nodes: no say
+    first = lab[np.arange(len(lab)), np.argmax(real, axis=1)]
+    untied = np.any(real & ((lab != first[:, None]) | (lab < 0)), axis=1)
+    if untied.any():
+        covered = np.unique(triplets[real])
+        loose = covered[label[covered] < 0]
+        log.warning("%d triplet(s) join images that share fewer than %d points: they are not stitched, so the "
+                    "images on either side come out as separate models%s", int(untied.sum()), MIN_SHARED_POINTS,
+                    (f"; {len(loose)} image(s) share that many with no other and are left out: "
+                     + ", ".join(graph.names[i] for i in loose)) if len(loose) else "")
+    return untied
 
 
 def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stitched, real: np.ndarray,
@@ -348,6 +399,8 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
         all_tracks = tracks.restrict_images(registered, min_length=2)
         for from_bearings in (False, True):
             C_new = _centres_from_tracks(K, R, C, ids, t, X, from_bearings)
+            if C_new is None:
+                continue
             if not avg.rank4 and not _keeps_triplet_shapes(*triplet_shapes, ids, C_new):
                 continue
             P_new = P.copy()
@@ -447,12 +500,22 @@ def _averaged_rotations(ids: np.ndarray, R: np.ndarray, i: np.ndarray, j: np.nda
     return average_rotations(R, pos[both, 0], pos[both, 1], R_ij[both])[0]
 
 
-def _centres_from_tracks(K, R, C, ids: np.ndarray, t: Tracks, X: np.ndarray, bearing_start: bool = False) -> np.ndarray:
-    """The registered cameras' centres re-solved from all tracks with their rotations fixed."""
+def _centres_from_tracks(K, R, C, ids: np.ndarray, t: Tracks, X: np.ndarray,
+                         bearing_start: bool = False) -> np.ndarray | None:
+    """The registered cameras' centres re-solved from all tracks with their rotations fixed.
+
+    None when the solve breaks down numerically (a singular system: a camera
+    the tracks hardly reach); the stitched centres then stand.
+    """
     local = -np.ones(len(K), int)
     local[ids] = np.arange(len(ids))
     t_local = Tracks(t.track, local[t.image], t.keypoint, t.xy, t.n_tracks)
-    return refine_positions(R[ids], C[ids], K[ids], t_local, X, bearing_start=bearing_start)[0]
+    try:
+        C_new = refine_positions(R[ids], C[ids], K[ids], t_local, X, bearing_start=bearing_start)[0]
+    except (RuntimeError, np.linalg.LinAlgError) as e:  # SuperLU: "Factor is exactly singular"
+        log.warning("the centre re-solve from the tracks failed (%s): the stitched centres stand", e)
+        return None
+    return C_new if np.all(np.isfinite(C_new)) else None
 
 
 def _track_colors(graph: ViewGraph, t: Tracks) -> np.ndarray | None:

@@ -42,11 +42,13 @@ def test_vc_on_a_noisy_mixed_scene_registers_everything_with_bounded_error():
     assert e.mean_rotation < 0.5
 
 
-def test_auto_picks_r4_on_a_straight_kitti_trajectory_and_vc_on_a_ring():
+def test_auto_picks_r4_on_a_straight_uncalibrated_kitti_trajectory_and_vc_on_a_ring():
     s = make_scene(SceneOptions(layout="kitti", n_cameras=12, n_points=1200))  # KITTI 00, frames 0-11: straight
-    g = measure(s, MeasureOptions(noise_px=0.5, calibrated=True))
-    method, why = choose_method(g)
-    assert method == "r4" and why["collinear_fraction"] == 1.0
+    for calibrated, expected in ((False, "r4"), (True, "vc")):  # calibrated: VC, as accurate and safe on long runs
+        g = measure(s, MeasureOptions(noise_px=0.5, calibrated=calibrated))
+        method, why = choose_method(g)
+        assert method == expected and why["collinear_fraction"] == 1.0 and why["one_line"]
+        assert why["baseline_spread_deg"] < 0.2 * why["thresholds"]["baseline_spread_deg"]
     s = make_scene(SceneOptions(layout="ring", n_cameras=12, n_points=800))
     g = measure(s, MeasureOptions(noise_px=0.5, calibrated=True))
     method, why = choose_method(g)
@@ -55,3 +57,19 @@ def test_auto_picks_r4_on_a_straight_kitti_trajectory_and_vc_on_a_ring():
     n_virtual = 0 if avg.virtual is None else avg.virtual.n
     assert n_virtual <= 0.25 * cover.kept.sum()
     assert models[0].n_registered == 12
+
+
+@pytest.mark.parametrize("calibrated", [True, False])
+def test_auto_does_not_take_a_turning_road_for_one_line(calibrated):
+    """KITTI 00 frames 1535-1564: each triplet turns by under 5 degrees, the road by 43 (ground truth)."""
+    kitti = dict(kitti_sequence="00", kitti_start=1535)
+    s = make_scene(SceneOptions(layout="kitti", n_cameras=30, n_points=1800, **kitti))
+    g = measure(s, MeasureOptions(noise_px=0.5, outlier_fraction=0.1, calibrated=calibrated, max_pairs_per_image=8))
+    method, why = choose_method(g)
+    assert why["collinear_fraction"] == 1.0  # the triplet test alone would pick R4
+    assert method == "vc" and why["baseline_spread_deg"] > 2 * why["thresholds"]["baseline_spread_deg"]
+    if calibrated:  # R4 registered 22, 19 and 13 of the 30 cameras on seeds 0-2; VC all, within 5 mm
+        scene, graph, tracks, cover, avg, models = solve_scene("kitti", "vc", True, n=30, noise=0.5, outliers=0.1,
+                                                               points_per_camera=60, **kitti)
+        e = pose_errors(models[0].R, models[0].C, models[0].registered, scene.R, scene.C)
+        assert models[0].n_registered == 30 and e.mean_position / mean_baseline(scene) < 0.02

@@ -131,3 +131,28 @@ def triplet_correspondences(tracks: Tracks, triplets: np.ndarray, max_per_triple
         keep = (np.arange(len(owner)) - first) < max_per_triplet
         owner, obs = owner[keep], obs[keep]
     return owner, obs
+
+
+MIN_SHARED_POINTS = 5  # the points a calibrated relative pose needs: fewer leave two cameras' frames untied
+
+
+def tied_groups(tracks: Tracks, n_images: int, min_shared: int = MIN_SHARED_POINTS) -> np.ndarray:
+    """Label (n_images,) of the groups of images that shared points tie together; -1 for an image without any.
+
+    Two images are tied when they see `min_shared` or more points in common,
+    and a group is a connected set of ties. Bundle adjustment and the centre
+    re-solve see cameras only through their points, so between two groups
+    they have nothing that fixes the relative position and scale: one model
+    over both is not determined (its normal equations are singular).
+    """
+    counts = tracks.lengths[tracks.track]
+    seen = counts >= 2
+    A = coo_matrix((np.ones(int(seen.sum())), (tracks.image[seen], tracks.track[seen])),
+                   shape=(n_images, max(tracks.n_tracks, 1))).tocsr()
+    shared = (A @ A.T).tocoo()
+    keep = (shared.data >= min_shared) & (shared.row != shared.col)
+    ties = coo_matrix((np.ones(int(keep.sum())), (shared.row[keep], shared.col[keep])), shape=(n_images, n_images))
+    _, label = connected_components(ties, directed=False)
+    alone = np.bincount(label, minlength=n_images)[label] == 1
+    label = np.where(alone, -1, label)
+    return label
