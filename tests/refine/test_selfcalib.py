@@ -73,6 +73,22 @@ def test_noise_free_upgrade_is_exact(layout):
     assert ref.info["H_fit"] < 1e-9
 
 
+def test_the_sparse_solver_frees_the_shared_focal_length_too(monkeypatch):
+    """Past DENSE_LIMIT (about 1000 cameras for the Euclidean step) the reduced system is sparse; the
+    final adjustment, which frees the shared focal length, must run there and stay exact."""
+    import core.refine.projective as pr
+
+    monkeypatch.setattr(pr, "DENSE_LIMIT", 0)
+    rng = np.random.default_rng(1)
+    scene = make_scene(SceneOptions(layout="random", n_cameras=8, n_points=200, seed=1))
+    tracks, kept = tracks_from_scene(scene, 0.0, rng)
+    P, X = _projective(scene, kept, random_projective(rng))
+    P[:, :, 3] += 1e-4 * rng.normal(size=(8, 3))  # a start off the optimum: the adjustment must take steps
+    up = metric_upgrade(P, scene.sizes, X, tracks)
+    assert up.info["refined"]
+    assert np.max(np.abs(up.focal / scene.K[:, 0, 0] - 1)) < 1e-6
+
+
 def test_reflections_are_resolved_by_cheirality():
     """det H < 0 (a mirror) and a point reflection through the origin: the
     upgrade must still put every point in front of every camera."""
