@@ -360,8 +360,9 @@ def _untied_triplets(graph: ViewGraph, tracks: Tracks, triplets: np.ndarray) -> 
     if untied.any():
         covered = np.unique(triplets[real])
         loose = covered[label[covered] < 0]
-        log.warning("%d triplet(s) join images that share fewer than %d points: they are not stitched, so the "
-                    "images on either side come out as separate models%s", int(untied.sum()), MIN_SHARED_POINTS,
+        log.warning("%d triplet(s) join images that shared points do not tie (fewer than %d per pair along any "
+                    "chain): they are not stitched, and groups of images that only they joined come out as "
+                    "separate models%s", int(untied.sum()), MIN_SHARED_POINTS,
                     (f"; {len(loose)} image(s) share that many with no other and are left out: "
                      + ", ".join(graph.names[i] for i in loose)) if len(loose) else "")
     return untied

@@ -80,3 +80,12 @@ def test_ablation_runs_every_configuration(tmp_path):
     assert "position_error" not in vc["VC, refine tracks"]  # --no-ba: no after-BA figures
     assert (tmp_path / "ablation.png").stat().st_size > 1000
     assert "| line (synthetic) | VC, refine tracks |" in out
+
+
+def test_auto_against_vc_and_r4(tmp_path):
+    out = bench("auto", "--windows", "00:0:12", "--seeds", 0, "--threads", 1, "--out", tmp_path)
+    r = json.loads((tmp_path / "results.json").read_text())
+    assert [row["method"] for row in r["rows"]] == ["auto", "vc", "r4"] and r["calibrated"]
+    auto, vc = r["rows"][0], r["rows"][1]
+    assert auto["auto_pick"] == "vc" and auto["position_error_before_ba"] == vc["position_error_before_ba"]
+    assert "| 00:0:12 | auto (vc) |" in out

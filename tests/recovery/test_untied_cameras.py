@@ -39,7 +39,7 @@ def test_a_model_whose_halves_share_no_points_is_split_exactly(caplog):
     avg = average_tensors(graph, build_cover(graph, "vc"), None)
     with caplog.at_level(logging.WARNING, logger="core.solver"):
         models = recover_models(graph, cut, avg)
-    assert "share fewer than 5 points" in caplog.text
+    assert "shared points do not tie" in caplog.text
     assert sorted(np.flatnonzero(m.registered).tolist() for m in models) == [list(range(6)), list(range(6, 12))]
     for m in models:  # each half on its own is exact
         e = pose_errors(m.R, m.C, m.registered, scene.R, scene.C)
