@@ -67,7 +67,7 @@ def _reconstruct_parser(sub):
     p.add_argument("input", help="image folder, COLMAP database (.db) or track file (.mat)")
     p.add_argument("--out", required=True, help="output folder (report.json, cameras.json, sparse/, points.ply)")
     p.add_argument("--method", default="auto", choices=["auto", "vc", "r4", "gpsfm", "gesfm"],
-                   help="auto picks R4 for fully collinear input and VC otherwise")
+                   help="auto picks R4 for uncalibrated input whose whole set of cameras is on one line, VC otherwise")
     cal = p.add_mutually_exclusive_group()
     cal.add_argument("--calibration", help="KITTI calib.txt, 3x3 K.txt, or COLMAP cameras.txt/cameras.bin")
     cal.add_argument("--focal", type=float, help="focal length in pixels (principal point at the image centre)")

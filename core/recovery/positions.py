@@ -132,7 +132,10 @@ def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks
         ray = X[j] - C[i]
         d = np.linalg.norm(ray, axis=1)  # finite: the points were made finite above
         scale = float(np.median(d))
-        angle = np.arccos(np.clip(np.nan_to_num(np.einsum("ki,ki->k", ray, v) / d, nan=-1.0), -1.0, 1.0))
+        if not scale > 0:  # the points sit on their cameras (a collapsed start): no depth to weigh by
+            break
+        with np.errstate(invalid="ignore", divide="ignore"):  # a point on its camera: the worst angle
+            angle = np.arccos(np.clip(np.nan_to_num(np.einsum("ki,ki->k", ray, v) / d, nan=-1.0), -1.0, 1.0))
         sigma = max(3.0 * float(np.median(angle)), 1e-9)
         # 1/d^2 turns the residual into an angle (capped: a camera must not win weight by closing in on
         # a wrong point); the Cauchy factor discounts wrong matches
