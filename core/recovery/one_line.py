@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import breadth_first_order, connected_components
+from scipy.sparse.csgraph import breadth_first_order, connected_components, shortest_path
 
 from ..geometry import unit_frobenius
 from ..graph.collinearity import pseudo_intrinsics
@@ -35,15 +35,24 @@ from .stitch import group_median
 
 
 def _chained_rotations(n: int, a: np.ndarray, b: np.ndarray, M: np.ndarray, root: int) -> np.ndarray:
-    """Rotations composed along a breadth-first tree of the pairs (R_a = M R_b), a start for averaging."""
-    g = coo_matrix((np.arange(1, len(a) + 1), (a, b)), shape=(n, n)).tocsr()
-    edge = (g + g.T).tocsr()
-    order, parent = breadth_first_order(edge, root, directed=False)
+    """Rotations composed along a breadth-first tree of the pairs (R_a = M R_b), a start for averaging.
+
+    One batch per level of the tree; cameras the tree does not reach keep the identity.
+    """
+    edge = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)).tocsr()
+    _, parent = breadth_first_order(edge, root, directed=False)
+    level = shortest_path(edge, unweighted=True, directed=False, indices=root)
+    child = np.flatnonzero((parent >= 0) & np.isfinite(level))
+    p = parent[child]
+    keys = a.astype(np.int64) * n + b
+    order = np.argsort(keys)
+    forward = np.isin(p.astype(np.int64) * n + child, keys)  # the pair is (parent, child): R_child = M^T R_parent
+    k = order[np.searchsorted(keys[order], np.where(forward, p.astype(np.int64) * n + child, child.astype(np.int64) * n + p))]
+    step = np.where(forward[:, None, None], np.swapaxes(M[k], 1, 2), M[k])
     R = np.repeat(np.eye(3)[None], n, axis=0)
-    for c in order[1:]:  # the reached cameras only; one pass over them, not over pairs
-        p = parent[c]
-        k = int(g[p, c]) - 1
-        R[c] = M[k].T @ R[p] if k >= 0 else M[int(g[c, p]) - 1] @ R[p]
+    for depth in range(1, int(level[child].max()) + 1 if len(child) else 1):  # a loop over levels, not cameras
+        at = level[child] == depth
+        R[child[at]] = step[at] @ R[p[at]]
     return R
 
 
