@@ -13,10 +13,11 @@ world directions R_i^T t_ij are compared with their principal axis. On
 one line they are all parallel, whatever the spacing of the cameras.
 
 Without a calibration the pairs' tensors are read through the same stand-in
-intrinsics as the triplet test's angle (focal = the long side): the
-directions are then approximate, more so the further they are from the
-principal point, which is why only a gross spread is taken to mean "not one
-line".
+intrinsics as the triplet test's angle (focal = the long side). The
+directions are then approximate: a stand-in focal length longer than the
+true one (the usual case) makes the angles smaller, so the test errs
+towards one line. The turns of `linea benchmark auto --uncalibrated` still
+measured 21 to 23 degrees against the threshold's 9.9 (36 to 41 calibrated).
 """
 
 from __future__ import annotations
@@ -33,7 +34,6 @@ from .rotations import average_rotations
 from .stitch import group_median
 
 
-
 def _chained_rotations(n: int, a: np.ndarray, b: np.ndarray, M: np.ndarray, root: int) -> np.ndarray:
     """Rotations composed along a breadth-first tree of the pairs (R_a = M R_b), a start for averaging.
 
@@ -46,8 +46,9 @@ def _chained_rotations(n: int, a: np.ndarray, b: np.ndarray, M: np.ndarray, root
     p = parent[child]
     keys = a.astype(np.int64) * n + b
     order = np.argsort(keys)
-    forward = np.isin(p.astype(np.int64) * n + child, keys)  # the pair is (parent, child): R_child = M^T R_parent
-    k = order[np.searchsorted(keys[order], np.where(forward, p.astype(np.int64) * n + child, child.astype(np.int64) * n + p))]
+    down, up = p.astype(np.int64) * n + child, child.astype(np.int64) * n + p
+    forward = np.isin(down, keys)  # the pair is (parent, child): R_child = M^T R_parent; else R_child = M R_parent
+    k = order[np.searchsorted(keys[order], np.where(forward, down, up))]
     step = np.where(forward[:, None, None], np.swapaxes(M[k], 1, 2), M[k])
     R = np.repeat(np.eye(3)[None], n, axis=0)
     for depth in range(1, int(level[child].max()) + 1 if len(child) else 1):  # a loop over levels, not cameras
