@@ -89,3 +89,9 @@ def test_auto_against_vc_and_r4(tmp_path):
     auto, vc = r["rows"][0], r["rows"][1]
     assert auto["auto_pick"] == "vc" and auto["position_error_before_ba"] == vc["position_error_before_ba"]
     assert "| 00:0:12 | auto (vc) |" in out
+
+
+def test_auto_refuses_a_window_past_the_sequence():
+    p = subprocess.run([sys.executable, "-m", "core.cli", "benchmark", "auto", "--windows", "06:1090:300"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "sequence 06 has 1101 poses" in p.stderr and "Traceback" not in p.stderr

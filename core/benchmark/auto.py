@@ -89,9 +89,27 @@ def summary(rows: list[dict], calibrated: bool) -> list[dict]:
     return out
 
 
+def _window(text: str) -> str:
+    """SEQUENCE:FIRST:FRAMES, checked as argparse reads it."""
+    import argparse
+
+    from ..synthetic import KITTI_POSES
+
+    parts = text.split(":")
+    if len(parts) != 3 or not (parts[1].isdigit() and parts[2].isdigit()) or int(parts[2]) < 3:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected SEQUENCE:FIRST:FRAMES, e.g. 06:750:300 (3 frames or more)")
+    poses = KITTI_POSES / f"{parts[0]}.txt"
+    if not poses.is_file():
+        raise argparse.ArgumentTypeError(f"{text!r}: no KITTI poses {poses}")
+    have = sum(1 for _ in poses.open())
+    if int(parts[1]) + int(parts[2]) > have:
+        raise argparse.ArgumentTypeError(f"{text!r}: sequence {parts[0]} has {have} poses")
+    return text
+
+
 def add_parser(sub):
     p = sub.add_parser("auto", help="what --method auto picks on straight and turning KITTI windows, against VC and R4")
-    p.add_argument("--windows", nargs="+", default=list(WINDOWS), help="SEQUENCE:FIRST:FRAMES of KITTI poses")
+    p.add_argument("--windows", nargs="+", type=_window, default=list(WINDOWS), help="SEQUENCE:FIRST:FRAMES of KITTI poses")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     p.add_argument("--uncalibrated", action="store_true", help="fundamental matrices, no K")
     p.add_argument("--ba", action="store_true", help="also bundle-adjust (and upgrade uncalibrated models)")
