@@ -70,6 +70,12 @@ def homogeneous(x: np.ndarray) -> np.ndarray:
     return np.concatenate([x, np.ones(x.shape[:-1] + (1,))], axis=-1)
 
 
+def normalised_points(N: np.ndarray, image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Pixels xy (k, 2) of images `image` (k,) as homogeneous points N[image] x, scaled to a last coordinate of 1."""
+    x = np.einsum("kij,kj->ki", N[image], np.c_[xy, np.ones(len(xy))])
+    return x / x[:, 2:3]
+
+
 def dehomogenise(x: np.ndarray) -> np.ndarray:
     """Divide by the last coordinate and drop it."""
     return x[..., :-1] / x[..., -1:]

@@ -18,7 +18,7 @@ from .averaging.admm import AveragingOptions, AveragingResult, average
 from .averaging.nview import PairBlocks, hartley_normalisers, normalise_blocks
 from .averaging.virtual import VirtualCameras, build_virtual_cameras, choose_matches
 from .errors import Cancelled, InputError, ReconstructionError
-from .geometry import projection_from_pose, unit_frobenius
+from .geometry import normalised_points, projection_from_pose, unit_frobenius
 from .graph.collinearity import triplet_epipoles
 from .graph.cover import CoverOptions, TripletCover, build_cover, measure_triplets, spanning_tree_union, triangles
 from .graph.tracks import MIN_SHARED_POINTS, Tracks, tied_groups, triplet_correspondences
@@ -174,20 +174,15 @@ def measured_blocks(graph: ViewGraph, N: np.ndarray, calibrated: bool) -> PairBl
     return normalise_blocks(PairBlocks(graph.n_images, graph.pairs, graph.F), N)
 
 
-def _homog_norm(N: np.ndarray, image: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    x = np.einsum("kij,kj->ki", N[image], np.c_[xy, np.ones(len(xy))])
-    return x / x[:, 2:3]
-
-
 def _pair_corr(graph: ViewGraph, N: np.ndarray, options: SolverOptions):
     owner, xi, xj = pair_correspondences(graph, np.arange(len(graph.pairs)), options.max_pair_matches, options.seed)
     i, j = graph.pairs[owner, 0], graph.pairs[owner, 1]
-    return owner, _homog_norm(N, i, xi), _homog_norm(N, j, xj)
+    return owner, normalised_points(N, i, xi), normalised_points(N, j, xj)
 
 
 def _triplet_corr(tracks: Tracks, triplets: np.ndarray, N: np.ndarray, options: SolverOptions):
     owner, obs = triplet_correspondences(tracks, triplets, options.max_triplet_matches, options.seed)
-    xs = [_homog_norm(N, tracks.image[obs[:, k]], tracks.xy[obs[:, k]]) for k in range(3)]
+    xs = [normalised_points(N, tracks.image[obs[:, k]], tracks.xy[obs[:, k]]) for k in range(3)]
     return owner, obs, xs
 
 

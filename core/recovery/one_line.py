@@ -26,7 +26,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, shortest_path
 
-from ..geometry import unit_frobenius
+from ..geometry import normalised_points, unit_frobenius
 from ..graph.collinearity import pseudo_intrinsics
 from ..graph.viewgraph import ViewGraph, pair_correspondences
 from .euclidean import relative_poses
@@ -82,8 +82,8 @@ def baseline_spread_deg(graph: ViewGraph, min_inliers: int, seed: int = 0) -> fl
     i, j = pairs[:, 0], pairs[:, 1]
     E = graph.E[strong] if graph.calibrated else np.swapaxes(K[i], 1, 2) @ graph.F[strong] @ K[j]
     owner, xi, xj = pair_correspondences(graph, strong, 50, seed)
-    hom = lambda img, xy: np.einsum("kij,kj->ki", Kinv[img], np.c_[xy, np.ones(len(xy))])  # noqa: E731
-    R_ij, t_ij, _ = relative_poses(unit_frobenius(E), owner, hom(i[owner], xi), hom(j[owner], xj))
+    R_ij, t_ij, _ = relative_poses(unit_frobenius(E), owner, normalised_points(Kinv, i[owner], xi),
+                                   normalised_points(Kinv, j[owner], xj))
     start = _chained_rotations(n, i, j, R_ij, root=int(i[0]))
     R, _ = average_rotations(start, i, j, R_ij, fixed=int(i[0]))
     d = np.einsum("kji,kj->ki", R[i], t_ij)  # R_i^T t_ij: camera i's centre seen from j, in the world frame
