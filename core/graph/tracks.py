@@ -154,5 +154,4 @@ def tied_groups(tracks: Tracks, n_images: int, min_shared: int = MIN_SHARED_POIN
     ties = coo_matrix((np.ones(int(keep.sum())), (shared.row[keep], shared.col[keep])), shape=(n_images, n_images))
     _, label = connected_components(ties, directed=False)
     alone = np.bincount(label, minlength=n_images)[label] == 1
-    label = np.where(alone, -1, label)
-    return label
+    return np.where(alone, -1, label)
