@@ -266,7 +266,7 @@ def _connect(path: Path) -> sqlite3.Connection:
     try:
         con = sqlite3.connect(read_only_uri(path), uri=True)
         tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-    except sqlite3.DatabaseError as e:
+    except (sqlite3.DatabaseError, UnicodeDecodeError) as e:  # a damaged schema may not even decode
         raise InputError(f"{path}: not a COLMAP database ({e})") from None
     missing = [t for t in _REQUIRED_TABLES if t not in tables]
     if missing:
@@ -287,6 +287,15 @@ def _mat3(b) -> np.ndarray | None:
         return None
     m = np.frombuffer(b, np.float64).reshape(3, 3)
     return m.copy() if np.all(np.isfinite(m)) and np.any(m != 0) else None
+
+
+def _unit(m: np.ndarray | None) -> np.ndarray | None:
+    """m scaled to unit Frobenius norm; None when it is None, zero, or overflows (finite but huge entries)."""
+    if m is None:
+        return None
+    with np.errstate(over="ignore", invalid="ignore"):
+        u = m / np.linalg.norm(m)
+    return u if np.all(np.isfinite(u)) and np.any(u != 0) else None
 
 
 def _read_cameras(con, path: Path) -> dict[int, _Camera]:
@@ -399,13 +408,14 @@ def read_database(path: str | Path, K: np.ndarray | None = None, calibrated: boo
         E = Ec.T.copy() if (Ec is not None and use_db_E and config == _CALIBRATED) else None
         if calibrated and E is not None:
             F = np.linalg.inv(K[a]).T @ E @ np.linalg.inv(K[b])
+        F, E = _unit(F), _unit(E)  # None too where a damaged blob overflows
         if F is None or (calibrated and E is None):
             todo.append((a, b, m))
             continue
         pairs.append((a, b))
         inliers.append(m)
-        Fs.append(F / np.linalg.norm(F))
-        Es.append(E / np.linalg.norm(E) if E is not None else None)
+        Fs.append(F)
+        Es.append(E)
         putative.append(matches.get((a, b), m))
     if todo:
         log.info("%s: estimating the two-view geometry of %d pair(s)", path, len(todo))
@@ -584,8 +594,8 @@ def read_cached_pairs(path: str | Path, n_keypoints: list[int]) -> tuple[dict, d
         con.close()
     geo = {}
     for key, (m, Fc, Ec, config) in tvgs.items():
-        if Fc is None:
+        F = None if Fc is None else _unit(F_from_colmap(Fc))
+        if F is None:
             continue
-        F = F_from_colmap(Fc)
-        geo[key] = (m, F / np.linalg.norm(F), None if Ec is None or config != _CALIBRATED else Ec.T / np.linalg.norm(Ec))
+        geo[key] = (m, F, None if Ec is None or config != _CALIBRATED else _unit(Ec.T))
     return matches, geo
