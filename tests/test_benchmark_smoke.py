@@ -9,6 +9,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from tests.conftest import data_path
@@ -95,3 +96,21 @@ def test_auto_refuses_a_window_past_the_sequence():
     p = subprocess.run([sys.executable, "-m", "core.cli", "benchmark", "auto", "--windows", "06:1090:300"],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "sequence 06 has 1101 poses" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_photos_temple_ring_against_pycolmaps_own_pipeline(tmp_path):
+    out = bench("photos", data_path("middlebury_temple_ring"), "--data", "", "--threads", 1, "--out", tmp_path)
+    rows = json.loads((tmp_path / "results.json").read_text())["rows"]
+    assert [r["method"].split(" ")[0] for r in rows] == ["Linea", "GLOMAP"]
+    for r in rows:
+        assert r["set"] == "middlebury_temple_ring" and r["reference"].endswith("templeSR_par.txt")
+        assert r["registered"] >= 3 and r["observations"] >= 2 * r["points"] > 0
+        assert np.isfinite(r["position_error_spacing"]) and np.isfinite(r["rotation_error_deg"])
+    assert rows[0]["rotation_error_deg"] < 5  # the conventions agree (GLOMAP's own result varies from run to run)
+    assert "| middlebury_temple_ring | GLOMAP (pycolmap) |" in out
+
+
+def test_photos_refuses_a_folder_that_does_not_exist(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "core.cli", "benchmark", "photos", str(tmp_path / "nope"), "--data", ""],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode != 0 and "not a folder" in p.stderr and "Traceback" not in p.stderr

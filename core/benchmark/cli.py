@@ -6,8 +6,8 @@ from __future__ import annotations
 def add_parser(sub):
     p = sub.add_parser("benchmark", help="measure Linea against its peers")
     bsub = p.add_subparsers(dest="suite", required=True)
-    from . import ablation, auto, averaging, kitti, scale, synthetic, tracks
+    from . import ablation, auto, averaging, kitti, photos, scale, synthetic, tracks
 
-    for suite in (averaging, synthetic, kitti, tracks, scale, ablation, auto):
+    for suite in (averaging, synthetic, kitti, tracks, scale, ablation, auto, photos):
         suite.add_parser(bsub)
     return p

@@ -32,15 +32,21 @@ class PeerResult:
     seconds: float
     n_models: int
     error: str | None = None
+    n_points: int = 0
+    n_observations: int = 0
 
 
-def _child(peer: str, db: str, images: str, names: list[str], queue, seed: int):
+def _child(peer: str, db: str | None, images: str, names: list[str], queue, seed: int):
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
     out = tempfile.mkdtemp(prefix=f"linea-{peer}-")
     try:
         t0 = time.perf_counter()
+        if db is None:  # end to end: the peer's own features and matches, with its defaults
+            db = str(Path(out) / "database.db")
+            pycolmap.extract_features(db, images, image_names=names)
+            pycolmap.match_exhaustive(db)
         if peer == "glomap":
             opt = pycolmap.GlobalPipelineOptions()
             opt.random_seed = seed
@@ -57,6 +63,7 @@ def _child(peer: str, db: str, images: str, names: list[str], queue, seed: int):
         C = np.full((n, 3), np.nan)
         f = np.full(n, np.nan)
         err = float("nan")
+        n_points = n_obs = 0
         if recs:
             rec = max(recs.values(), key=lambda r: r.num_reg_images())
             for img in rec.images.values():
@@ -70,19 +77,21 @@ def _child(peer: str, db: str, images: str, names: list[str], queue, seed: int):
                 reg[i] = True
             rec.update_point_3d_errors()
             err = float(rec.compute_mean_reprojection_error())
-        queue.put(PeerResult(peer, reg, R, C, f, err, seconds, len(recs)))
+            n_points, n_obs = rec.num_points3D(), rec.compute_num_observations()
+        queue.put(PeerResult(peer, reg, R, C, f, err, seconds, len(recs), None, n_points, n_obs))
     except Exception as e:  # the peer failed: say so in its row
         queue.put(PeerResult(peer, np.zeros(len(names), bool), np.full((len(names), 3, 3), np.nan),
                              np.full((len(names), 3), np.nan), np.full(len(names), np.nan), float("nan"),
                              float("nan"), 0, f"{type(e).__name__}: {e}"))
 
 
-def run_peer(peer: str, database: Path, images: Path | None, names: list[str], timeout_s: float = 600.0,
+def run_peer(peer: str, database: Path | None, images: Path | None, names: list[str], timeout_s: float = 600.0,
              seed: int = 0) -> PeerResult:
     """Run GLOMAP (`glomap`) or COLMAP incremental (`colmap`) on `database`.
 
     `images` may be an empty folder for synthetic scenes: the peers only read
-    pixels for point colours.
+    pixels for point colours. Without a database the peer runs end to end on
+    the images `names` in `images`: its own features and exhaustive matching.
     """
     if peer not in PEERS:
         raise ValueError(f"unknown peer {peer!r}")
@@ -90,7 +99,8 @@ def run_peer(peer: str, database: Path, images: Path | None, names: list[str], t
         images = Path(tempfile.mkdtemp(prefix="linea-noimages-"))
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=_child, args=(peer, str(database), str(images), list(names), q, seed))
+    p = ctx.Process(target=_child, args=(peer, None if database is None else str(database), str(images),
+                                               list(names), q, seed))
     p.start()
     res, deadline = None, time.monotonic() + timeout_s
     while res is None and time.monotonic() < deadline:
