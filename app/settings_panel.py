@@ -130,6 +130,11 @@ class SettingsPanel(QWidget):
         self.ba.setChecked(d.bundle_adjustment)
         self.ba.setToolTip("Refine cameras and points by bundle adjustment (pycolmap / Ceres) after averaging. "
                            "Uncalibrated runs also get projective BA. Runs in a separate process that Cancel stops.")
+        self.resection = QCheckBox("Register left-over images")
+        self.resection.setChecked(d.resection)
+        self.resection.setToolTip("After the first BA round, register the images that no triplet placed from the "
+                                  "model's points (P3P RANSAC, at least 30 inliers), and leave out a model whose "
+                                  "cameras all joined a larger one.")
         self.seed = QSpinBox(minimum=0, maximum=2 ** 31 - 1, value=d.seed)
         self.seed.setToolTip("Random seed for RANSAC and sampling: a run is deterministic for a given seed.")
 
@@ -177,7 +182,7 @@ class SettingsPanel(QWidget):
                                         ("Min. inliers", self.min_inliers), ("Threads", self.threads)]))
         lay.addWidget(form("Collinearity", [("Angle |cos| ≥", angle_row), ("Epipole ratio <", self.epipole),
                                             ("Triplet error ≤", self.max_error)]))
-        lay.addWidget(form("Refinement", [(None, self.ba), ("Seed", self.seed)]))
+        lay.addWidget(form("Refinement", [(None, self.ba), (None, self.resection), ("Seed", self.seed)]))
         lay.addWidget(reset)
         lay.addStretch(1)
         scroll = QScrollArea()
@@ -198,6 +203,7 @@ class SettingsPanel(QWidget):
             w.valueChanged.connect(self._edited)
         self.calib_file.textChanged.connect(self._edited)
         self.ba.toggled.connect(self._edited)
+        self.resection.toggled.connect(self._edited)
         self.set_options(d)
 
     # ------------------------------------------------------------------
@@ -213,7 +219,7 @@ class SettingsPanel(QWidget):
         """Every input widget (the tests check each has a tooltip)."""
         return [self.method, self.virtual, self.calibration, self.calib_file, self.calib_browse, self.focal, self.pairing,
                 self.overlap, self.threads, self.min_inliers, self.angle, self.epipole, self.max_error, self.ba,
-                self.seed]
+                self.resection, self.seed]
 
     def calibration_source(self) -> str:
         return self.calibration.currentData()
@@ -237,7 +243,7 @@ class SettingsPanel(QWidget):
         solver = replace(b.solver, cover=cover, seed=seed, virtual_cameras=self.virtual.currentData())
         return replace(b, method=self.method.currentData(), calibration=calibration, focal=focal,
                        uncalibrated=src == "none", frontend=frontend, solver=solver,
-                       bundle_adjustment=self.ba.isChecked(), seed=seed)
+                       bundle_adjustment=self.ba.isChecked(), resection=self.resection.isChecked(), seed=seed)
 
     def set_options(self, o: PipelineOptions) -> None:
         """Show `o`; options the form has no widget for are kept and passed through."""
@@ -267,6 +273,7 @@ class SettingsPanel(QWidget):
             self.epipole.setValue(c.epipole_threshold)
             self.max_error.setValue(c.max_error)
             self.ba.setChecked(o.bundle_adjustment)
+            self.resection.setChecked(o.resection)
             self.seed.setValue(o.seed)
         finally:
             for w, b in zip(self.widgets(), blockers):

@@ -50,6 +50,7 @@ def first_stage_to_run(previous, previous_path, path, options: PipelineOptions) 
         return "cover"
     if _solver_key(old) != _solver_key(options):
         return "averaging"
-    if (old.bundle_adjustment, old.refine_focal) != (options.bundle_adjustment, options.refine_focal):
+    if (old.bundle_adjustment, old.refine_focal, old.resection) != (options.bundle_adjustment, options.refine_focal,
+                                                                     options.resection):
         return "refine"
     return None  # the same settings: the result is up to date

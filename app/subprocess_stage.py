@@ -39,7 +39,7 @@ class _PipeLogHandler(logging.Handler):
 
 
 def _child_refine(conn, inbox):
-    """Child side: receive (models, options), refine, send ('progress'|'log'|'done'|'error', ...) messages."""
+    """Child side: receive (models, options, inputs), refine, send ('progress'|'log'|'done'|'error', ...) messages."""
     import os
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -54,12 +54,12 @@ def _child_refine(conn, inbox):
         signal.signal(signal.SIGTERM, signal.SIG_DFL)  # ...which would print a stack trace when Cancel stops us
         from core.pipeline import refine
 
-        models, options = inbox.recv()
+        models, options, inputs = inbox.recv()
 
         def progress(stage, fraction, message=""):
             conn.send(("progress", stage, float(fraction), message))
 
-        out, notes = refine(models, options, progress=progress)
+        out, notes = refine(models, options, progress=progress, inputs=inputs)
         conn.send(("done", out, notes))
     except LineaError as e:
         conn.send(("error", type(e).__name__, str(e)))
@@ -69,7 +69,7 @@ def _child_refine(conn, inbox):
         conn.close()
 
 
-def refine_in_subprocess(models, options, progress=None, cancel=None, poll_s: float = 0.05,
+def refine_in_subprocess(models, options, progress=None, cancel=None, inputs=None, poll_s: float = 0.05,
                          start_timeout_s: float = 120.0):
     """`core.pipeline.refine` in a spawned child; `cancel()` terminates it within ~poll_s.
 
@@ -84,7 +84,7 @@ def refine_in_subprocess(models, options, progress=None, cancel=None, poll_s: fl
     proc.start()  # the models go by a pipe, not as arguments: start() would block until the child had imported numpy
     child.close()
     inbox.close()
-    threading.Thread(target=_send, args=(outbox, (models, options)), daemon=True, name="linea-ba-input").start()
+    threading.Thread(target=_send, args=(outbox, (models, options, inputs)), daemon=True, name="linea-ba-input").start()
     t0 = time.perf_counter()
     answered = False
     try:

@@ -267,9 +267,9 @@ class PipelineThread(QThread):
         elif req.ba_in_subprocess:
             from .subprocess_stage import refine_in_subprocess
 
-            models, notes = refine_in_subprocess(before, o, self._progress, cancel)
+            models, notes = refine_in_subprocess(before, o, self._progress, cancel, inputs)
         else:
-            models, notes = pipeline.refine(before, o, self._progress, cancel)
+            models, notes = pipeline.refine(before, o, self._progress, cancel, inputs)
         timings["bundle_adjustment"] = time.perf_counter() - t
         self._check()
         err0, err = _mean_error(before), _mean_error(models)

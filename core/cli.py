@@ -89,6 +89,8 @@ def _reconstruct_parser(sub):
                    help="bundle adjustment and a calibrated focal length: auto (default) refines a prior from EXIF, "
                         "--focal or a database and keeps a calibration file's; on refines any; off keeps any")
     p.add_argument("--no-ba", action="store_true", help="skip bundle adjustment")
+    p.add_argument("--no-resection", action="store_true",
+                   help="do not register the images that no triplet placed from the model's points")
     p.add_argument("--threads", type=int, default=0, help="worker processes for features and matching (0: all cores)")
     p.add_argument("--seed", type=int, default=0, help="random seed (RANSAC, sampling); the run is deterministic for a seed")
     p.add_argument("--angle-threshold", type=float, default=CoverOptions.angle_cos_threshold,
@@ -118,7 +120,7 @@ def _options_from_args(a):
                            solver=SolverOptions(cover=cover, seed=a.seed, refine=a.refine,
                                                 virtual_cameras=a.virtual_cameras,
                                                 averaging=AveragingOptions(essential_constraints=a.essential_constraints)),
-                           bundle_adjustment=not a.no_ba, seed=a.seed)
+                           bundle_adjustment=not a.no_ba, resection=not a.no_resection, seed=a.seed)
 
 
 def reconstruct(a) -> int:

@@ -130,3 +130,10 @@ def radial_undistort(x: np.ndarray, k: np.ndarray | float, iterations: int = 20)
     ok = np.isfinite(r) & (r >= 0) & ~fold & (np.abs(r + k * r ** 3 - rd) <= 1e-9 * np.maximum(rd, 1.0))
     scale = np.divide(r, rd, out=np.ones_like(rd), where=rd > 0)
     return np.where(ok[..., None], x * scale[..., None], np.nan)
+
+
+def through_lens(xy: np.ndarray, K: np.ndarray, k: float, distort: bool) -> np.ndarray:
+    """Pixels (m, 2) through the radial term k of camera K (square pixels): distorted, or undistorted."""
+    f, c = 0.5 * (K[0, 0] + K[1, 1]), K[:2, 2]
+    x = (xy - c) / f
+    return (radial_distort(x, k) if distort else radial_undistort(x, k)) * f + c

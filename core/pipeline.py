@@ -49,6 +49,9 @@ class PipelineOptions:
     frontend: FrontendOptions = field(default_factory=FrontendOptions)
     solver: SolverOptions = field(default_factory=SolverOptions)
     bundle_adjustment: bool = True
+    # after the first BA round, images that no triplet placed are registered from the model's points
+    # (refine.resection), and a model whose cameras all joined a larger one is left out
+    resection: bool = True
     seed: int = 0
 
 
@@ -94,7 +97,7 @@ class Result:
         from .io.output import build_report
 
         g = self.inputs.graph
-        n_reg = int(sum(m.n_registered for m in self.models))
+        n_reg = int(_registered(self.models, g.n_images).sum())  # an image in two models counts once
         err = _mean_error(self.models)
         err0 = _mean_error(self.models_before_ba)
         v = self.averaged.virtual
@@ -110,6 +113,7 @@ class Result:
                         "mean_reprojection_error_px": m.mean_reprojection_error(),
                         "projective_ba_error_px": m.info.get("projective_ba", {}).get("mean_error_px"),
                         "cameras_from": m.info.get("cameras_from"),
+                        "resected": [m.names[i] for i in m.info.get("resected", [])],
                         **_focal_info(m)}
                        for m in self.models],
             "unregistered": [g.names[i] for i in np.flatnonzero(~_registered(self.models, g.n_images))],
@@ -364,11 +368,14 @@ def run_recovery(inputs: Inputs, averaged: Averaged, options: PipelineOptions, p
 # stage 5: refinement (BA; projective BA and metric upgrade when uncalibrated)
 
 
-def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=None) -> tuple[list[Model], list[str]]:
+def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=None,
+           inputs: Inputs | None = None) -> tuple[list[Model], list[str]]:
     """Bundle-adjust each model. Projective models are refined, upgraded to metric, then refined again.
 
-    Then a camera that sees too few of its model's points is not registered, and a model left with fewer
-    than three cameras is left out (`refine.filtering`); when none is left, ReconstructionError.
+    With `inputs` (and `options.resection`), the images that a model's points can place are registered
+    between the BA rounds (`refine.resection`), and a model whose cameras are all in a larger one is left
+    out. Then a camera that sees too few of its model's points is not registered, and a model left with
+    fewer than three cameras is left out (`refine.filtering`); when none is left, ReconstructionError.
     """
     from .refine.euclidean import bundle_adjust, shares_intrinsics
     from .refine.filtering import MIN_MODEL_CAMERAS, clean, drop_weak_cameras, min_observations
@@ -386,7 +393,15 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
         upgraded = 0.0 if m.metric else 0.5  # a projective model's metric upgrade, then the BA rounds
         if not m.metric:
             m = _upgrade(m, options, cancel, _span(progress, at(0.0), at(upgraded), f"{name}: metric upgrade"))
-        if options.bundle_adjustment:
+        held = _registered(out, m.n_images)
+        if held[m.registered].all():
+            notes.append(f"{name} is left out: its cameras are all in a larger model")
+            log.info("%s", notes[-1])
+            continue
+        resect = (lambda m: _resect(m, inputs, options, name)) if inputs is not None and options.resection else (lambda m: m)
+        if not options.bundle_adjustment:
+            m = resect(m)
+        else:
             # two rounds, as COLMAP does: BA, drop observations off by more than 4 px, BA again; the
             # second starts near the optimum and ends sooner (0.011 against 0.008 min on the sample)
             mid = upgraded + 0.6 * (1 - upgraded)
@@ -394,9 +409,9 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
             # model keeps the pinhole of its upgrade)
             radial = refine_focal and prior is not None
             _span(progress, at(upgraded), at(mid), f"{name}: bundle adjustment, round 1 of 2")
-            m = bundle_adjust(m, refine_focal=refine_focal, radial=radial, cancel=cancel)
+            m = resect(clean(bundle_adjust(m, refine_focal=refine_focal, radial=radial, cancel=cancel), max_error_px=4.0))
             _span(progress, at(mid), at(1.0), f"{name}: bundle adjustment, round 2 of 2")
-            m = bundle_adjust(clean(m, max_error_px=4.0), refine_focal=refine_focal, radial=radial, cancel=cancel)
+            m = bundle_adjust(m, refine_focal=refine_focal, radial=radial, cancel=cancel)
             m = clean(m, max_error_px=4.0)
         need = min_observations(focal_per_camera=refine_focal and not shares_intrinsics(m))
         kept = drop_weak_cameras(m, need)
@@ -424,6 +439,18 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
         raise ReconstructionError("nothing was reconstructed: no model kept three cameras that each see enough of "
                                   "its points")
     return out, notes
+
+
+def _resect(m: Model, inputs: Inputs, options: PipelineOptions, name: str) -> Model:
+    """`m` with the images its points place (`refine.resection`), which its info lists under "resected"."""
+    from .refine.resection import register_remaining
+
+    grown, added = register_remaining(m, inputs.graph, inputs.tracks, options.seed)
+    if not added:
+        return m
+    log.info("%s: %d image(s) registered from the model's points: %s", name, len(added),
+             ", ".join(m.names[i] for i in added[:8]) + (" ..." if len(added) > 8 else ""))
+    return replace(grown, info=dict(grown.info, resected=list(m.info.get("resected", [])) + added))
 
 
 def _span(progress, lo: float, hi: float, what: str):
@@ -531,7 +558,7 @@ def run(path: str | Path, options: PipelineOptions = PipelineOptions(), progress
     timings["recovery"] = time.perf_counter() - t
     _check(cancel)
     t = time.perf_counter()
-    models, notes = refine(before, options, progress, cancel)
+    models, notes = refine(before, options, progress, cancel, inputs)
     timings["bundle_adjustment"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
     if len(models) > 1:

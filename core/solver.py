@@ -412,7 +412,7 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
         if avg.calibrated:
             info["virtual_centres"] = part.C[~real].tolist()
         info["virtual_nodes"] = virt.tolist()
-    colors = _track_colors(graph, t)
+    colors = graph.track_colors(t)
     model = Model(list(graph.names), graph.sizes.copy(), registered, P, X, t, K=K, R=R, C=C, colors=colors,
                   metric=avg.calibrated, info=info)
     # before BA the cameras are only approximate: keep generous thresholds, BA tightens them
@@ -512,12 +512,3 @@ def _centres_from_tracks(K, R, C, ids: np.ndarray, t: Tracks, X: np.ndarray,
         log.warning("the centre re-solve from the tracks failed (%s): the stitched centres stand", e)
         return None
     return C_new if np.all(np.isfinite(C_new)) else None
-
-
-def _track_colors(graph: ViewGraph, t: Tracks) -> np.ndarray | None:
-    """Each point's colour: that of its first observation's keypoint."""
-    if graph.colors is None or t.n_tracks == 0:
-        return None
-    offsets = np.r_[0, np.cumsum([len(c) for c in graph.colors])]
-    first = np.r_[0, np.flatnonzero(np.diff(t.track)) + 1]
-    return np.concatenate(graph.colors)[offsets[t.image[first]] + t.keypoint[first]].astype(np.uint8)

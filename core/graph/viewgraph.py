@@ -90,6 +90,14 @@ class ViewGraph:
             info=dict(self.info, parent_images=images.tolist()),
         )
 
+    def track_colors(self, t) -> np.ndarray | None:
+        """Each track's colour (n_tracks, 3) uint8: that of its first observation's keypoint."""
+        if self.colors is None or t.n_tracks == 0:
+            return None
+        offsets = np.r_[0, np.cumsum([len(c) for c in self.colors])]
+        first = np.r_[0, np.flatnonzero(np.diff(t.track)) + 1]
+        return np.concatenate(self.colors)[offsets[t.image[first]] + t.keypoint[first]].astype(np.uint8)
+
     def components(self, min_size: int = 1) -> list[np.ndarray]:
         """Connected components of the viewing graph, largest first."""
         from scipy.sparse import coo_matrix

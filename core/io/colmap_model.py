@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry import projection_from_pose, radial_distort, radial_undistort
+from ..geometry import projection_from_pose, through_lens
 from ..model import Model
 from .calibration import COLMAP_PIXEL_OFFSET
 
@@ -80,7 +80,7 @@ def to_pycolmap(model: Model, shared_camera: bool = False):
         p2d_idx[starts[k]:ends[k]] = np.arange(ends[k] - starts[k])
         xy = t.xy[obs[starts[k]:ends[k]]]
         if radial is not None:  # the observations as the lens saw them
-            xy = _lens(xy, K[i], radial[i], distort=True)
+            xy = through_lens(xy, K[i], radial[i], distort=True)
         xy = xy + COLMAP_PIXEL_OFFSET
         image = pycolmap.Image(name=model.names[i], keypoints=np.ascontiguousarray(xy, np.float64),
                                camera_id=cam_of[int(i)], image_id=int(i) + 1)
@@ -109,13 +109,6 @@ def to_pycolmap(model: Model, shared_camera: bool = False):
     return rec
 
 
-def _lens(xy: np.ndarray, K: np.ndarray, k: float, distort: bool) -> np.ndarray:
-    """Pixels (m, 2) through the radial term k of camera K (square pixels): distorted, or undistorted."""
-    f, c = 0.5 * (K[0, 0] + K[1, 1]), K[:2, 2]
-    x = (xy - c) / f
-    return (radial_distort(x, k) if distort else radial_undistort(x, k)) * f + c
-
-
 def from_pycolmap(rec, model: Model) -> Model:
     """`model` with K, R, C, P and points taken from a reconstruction made by `to_pycolmap`.
 
@@ -139,7 +132,7 @@ def from_pycolmap(rec, model: Model) -> Model:
             if xy is model.tracks.xy:
                 xy = xy.copy()
             k_old = 0.0 if old_radial is None else float(old_radial[i])
-            xy[seen] = _lens(_lens(xy[seen], K_old, k_old, distort=True), K[i], float(cam.params[3]), distort=False)
+            xy[seen] = through_lens(through_lens(xy[seen], K_old, k_old, distort=True), K[i], float(cam.params[3]), distort=False)
             radial[i] = float(cam.params[3])
         T = image.cam_from_world()
         R[i] = T.rotation.matrix()

@@ -120,12 +120,12 @@ def test_radial_lens_model_round_trips_to_machine_precision():
 
 def _distorted(m, k):
     """The model's observations as a lens with radial term k would record them (square pixels)."""
-    from core.io.colmap_model import _lens
+    from core.geometry import through_lens
 
     xy = m.tracks.xy.copy()
     for i in range(m.n_images):
         seen = m.tracks.image == i
-        xy[seen] = _lens(xy[seen], m.K[i], k, distort=True)
+        xy[seen] = through_lens(xy[seen], m.K[i], k, distort=True)
     return replace(m, tracks=replace(m.tracks, xy=xy))
 
 

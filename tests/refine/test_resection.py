@@ -1,0 +1,84 @@
+"""Images that no triplet placed are registered from the model's points, exactly on exact data."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from core.graph.tracks import build_tracks
+from core.model import Model
+from core.pipeline import Inputs, PipelineOptions, refine
+from core.recovery.triangulate import to_euclidean, triangulate
+from core.refine.resection import MIN_INLIERS, register_remaining
+from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
+
+
+def _scene(noise=0.0, seed=0):
+    scene = make_scene(SceneOptions(layout="mixed", n_cameras=8, n_points=800, seed=seed))
+    graph = measure(scene, MeasureOptions(noise_px=noise, calibrated=True, exact=noise == 0, seed=seed))
+    return scene, graph, build_tracks(graph)
+
+
+def _true_model(scene, graph, tracks, registered) -> Model:
+    """The scene's own cameras for the `registered` images, and the points they triangulate."""
+    P = np.full((scene.n_cameras, 3, 4), np.nan)
+    P[registered] = scene.P[registered]
+    R = np.where(registered[:, None, None], scene.R, np.nan)
+    C = np.where(registered[:, None], scene.C, np.nan)
+    t = tracks.restrict_images(registered, min_length=2)
+    X = to_euclidean(triangulate(P, t, registered)[0])
+    return Model(list(graph.names), graph.sizes.copy(), registered.copy(), P, X, t, K=graph.K.copy(), R=R, C=C,
+                 metric=True)
+
+
+def test_a_left_out_camera_is_registered_exactly():
+    scene, graph, tracks = _scene()
+    registered = np.ones(scene.n_cameras, bool)
+    registered[[2, 5]] = False
+    model, added = register_remaining(_true_model(scene, graph, tracks, registered), graph, tracks)
+    assert sorted(added) == [2, 5] and model.registered.all()
+    for j in (2, 5):
+        assert np.abs(model.R[j] - scene.R[j]).max() < 1e-8
+        assert np.linalg.norm(model.C[j] - scene.C[j]) < 1e-8 * np.linalg.norm(scene.C[j] - scene.C[0])
+    assert model.mean_reprojection_error() < 1e-6  # every point triangulated again with the new cameras
+
+
+def test_noisy_resection_stays_within_the_noise():
+    scene, graph, tracks = _scene(noise=0.5, seed=1)
+    registered = np.ones(scene.n_cameras, bool)
+    registered[3] = False
+    model, added = register_remaining(_true_model(scene, graph, tracks, registered), graph, tracks, seed=1)
+    spacing = np.median(np.linalg.norm(np.diff(scene.C, axis=0), axis=1))
+    assert added == [3] and np.linalg.norm(model.C[3] - scene.C[3]) < 0.01 * spacing
+
+
+def test_an_image_that_sees_too_few_model_points_is_not_registered():
+    scene, graph, tracks = _scene()
+    registered = np.ones(scene.n_cameras, bool)
+    registered[4] = False
+    # image 4 keeps only MIN_INLIERS - 1 of its observations
+    mine = np.flatnonzero(tracks.image == 4)
+    drop = np.zeros(len(tracks.image), bool)
+    drop[mine[MIN_INLIERS - 1:]] = True
+    few = type(tracks)(tracks.track[~drop], tracks.image[~drop], tracks.keypoint[~drop], tracks.xy[~drop], tracks.n_tracks)
+    model, added = register_remaining(_true_model(scene, graph, few, registered), graph, few)
+    assert added == [] and not model.registered[4]
+
+
+def test_refine_leaves_out_a_model_whose_cameras_all_joined_a_larger_one():
+    scene, graph, tracks = _scene()
+    big = np.ones(scene.n_cameras, bool)
+    big[6] = False
+    small = np.zeros(scene.n_cameras, bool)
+    small[[5, 6, 7]] = True
+    models = [_true_model(scene, graph, tracks, big), _true_model(scene, graph, tracks, small)]
+    models = [replace(m, info={"part": k}) for k, m in enumerate(models)]
+    inputs = Inputs("synthetic", Path("."), graph, tracks, "ground truth")
+    out, notes = refine(models, PipelineOptions(bundle_adjustment=False), inputs=inputs)
+    assert len(out) == 1 and out[0].registered.all() and out[0].info["resected"] == [6]
+    assert any("model 2 of 2 is left out" in n for n in notes)
+    # without resection both models stay
+    out, _ = refine(models, PipelineOptions(bundle_adjustment=False, resection=False), inputs=inputs)
+    assert [m.n_registered for m in out] == [7, 3]
