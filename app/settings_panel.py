@@ -94,6 +94,12 @@ class SettingsPanel(QWidget):
         self.focal.setToolTip("Focal length in pixels, the same for every image; the principal point is the image centre.")
 
         # matching
+        self.extractor = QComboBox()
+        self.extractor.addItem("OpenCV SIFT", "opencv")
+        self.extractor.addItem("COLMAP's SIFT", "pycolmap")
+        self.extractor.setToolTip("Feature extractor. OpenCV's is the fast default; COLMAP's (the one GLOMAP and "
+                                  "COLMAP use) finds more matches on small or low-contrast photos, at 2 to 5 times "
+                                  "the front end's time (README, \"Photo collections\").")
         self.pairing = QComboBox()
         self.pairing.addItem("Sequential", "sequential")
         self.pairing.addItem("Exhaustive", "exhaustive")
@@ -178,8 +184,9 @@ class SettingsPanel(QWidget):
         lay.addWidget(form("Method", [("Method", self.method), ("Virtual cameras", self.virtual)]))
         self._calib_box = form("Calibration", [("Source", self.calibration), ("File", file_row), ("Focal", self.focal)])
         lay.addWidget(self._calib_box)
-        lay.addWidget(form("Matching", [("Pairing", self.pairing), ("Overlap", self.overlap),
-                                        ("Min. inliers", self.min_inliers), ("Threads", self.threads)]))
+        lay.addWidget(form("Matching", [("Features", self.extractor), ("Pairing", self.pairing),
+                                        ("Overlap", self.overlap), ("Min. inliers", self.min_inliers),
+                                        ("Threads", self.threads)]))
         lay.addWidget(form("Collinearity", [("Angle |cos| ≥", angle_row), ("Epipole ratio <", self.epipole),
                                             ("Triplet error ≤", self.max_error)]))
         lay.addWidget(form("Refinement", [(None, self.ba), (None, self.resection), ("Seed", self.seed)]))
@@ -194,7 +201,7 @@ class SettingsPanel(QWidget):
         outer.addWidget(scroll)
         self._scroll = scroll
 
-        for w in (self.method, self.virtual, self.calibration, self.pairing):
+        for w in (self.method, self.virtual, self.calibration, self.extractor, self.pairing):
             w.currentIndexChanged.connect(self._edited)
             compact(w, 8)  # they fill the column; the panel need not be as wide as the longest item
         for w in (self.overlap, self.threads, self.min_inliers, self.seed):
@@ -217,7 +224,8 @@ class SettingsPanel(QWidget):
                                + 2 * scroll.frameWidth())
     def widgets(self) -> list[QWidget]:
         """Every input widget (the tests check each has a tooltip)."""
-        return [self.method, self.virtual, self.calibration, self.calib_file, self.calib_browse, self.focal, self.pairing,
+        return [self.method, self.virtual, self.calibration, self.calib_file, self.calib_browse, self.focal,
+                self.extractor, self.pairing,
                 self.overlap, self.threads, self.min_inliers, self.angle, self.epipole, self.max_error, self.ba,
                 self.resection, self.seed]
 
@@ -235,7 +243,9 @@ class SettingsPanel(QWidget):
         elif src == "focal":
             focal = float(self.focal.value())
         b = self._base
-        frontend = replace(b.frontend, pairing=self.pairing.currentData(), overlap=int(self.overlap.value()),
+        features = replace(b.frontend.features, backend=self.extractor.currentData())
+        frontend = replace(b.frontend, features=features, pairing=self.pairing.currentData(),
+                           overlap=int(self.overlap.value()),
                            threads=int(self.threads.value()), min_inliers=int(self.min_inliers.value()))
         cover = replace(b.solver.cover, angle_cos_threshold=float(self.angle.value()),
                         epipole_threshold=float(self.epipole.value()), max_error=float(self.max_error.value()))
@@ -264,6 +274,7 @@ class SettingsPanel(QWidget):
                 src = "exif"
             self.calibration.setCurrentIndex(self.calibration.findData(src))
             fe = o.frontend
+            self.extractor.setCurrentIndex(max(self.extractor.findData(fe.features.backend), 0))
             self.pairing.setCurrentIndex(max(self.pairing.findData(fe.pairing), 0))
             self.overlap.setValue(fe.overlap)
             self.threads.setValue(max(fe.threads, 1) if fe.threads > 1 else (os.cpu_count() or 1))

@@ -72,6 +72,9 @@ def _reconstruct_parser(sub):
     cal.add_argument("--calibration", help="KITTI calib.txt, 3x3 K.txt, or COLMAP cameras.txt/cameras.bin")
     cal.add_argument("--focal", type=float, help="focal length in pixels (principal point at the image centre)")
     cal.add_argument("--uncalibrated", action="store_true", help="ignore any intrinsics: projective reconstruction + self-calibration")
+    p.add_argument("--features", default="opencv", choices=["opencv", "pycolmap"],
+                   help="SIFT extractor: OpenCV's (default, fast) or COLMAP's (more matches on small or low-contrast "
+                        "photos, 2 to 5 times the front end's time)")
     p.add_argument("--pairing", default="sequential", choices=["sequential", "exhaustive"])
     p.add_argument("--overlap", type=int, default=10, help="sequential pairing: match each image with the next N")
     p.add_argument("--refine", default=SolverOptions.refine, choices=REFINE_STEPS,
@@ -104,6 +107,7 @@ def _reconstruct_parser(sub):
 
 def _options_from_args(a):
     from .averaging.admm import AveragingOptions
+    from .frontend.features import FeatureOptions
     from .frontend.run import FrontendOptions
     from .graph.cover import CoverOptions
     from .pipeline import PipelineOptions
@@ -112,7 +116,8 @@ def _options_from_args(a):
     if a.overlap < 1:
         raise InputError("--overlap must be at least 1")
     threads = a.threads if a.threads > 0 else (os.cpu_count() or 1)
-    frontend = FrontendOptions(pairing=a.pairing, overlap=a.overlap, threads=threads)
+    frontend = FrontendOptions(features=FeatureOptions(backend=a.features), pairing=a.pairing, overlap=a.overlap,
+                               threads=threads)
     cover = CoverOptions(angle_cos_threshold=a.angle_threshold, epipole_threshold=a.epipole_threshold)
     return PipelineOptions(method=a.method, calibration=a.calibration, focal=a.focal, uncalibrated=a.uncalibrated,
                            refine_focal=a.refine_focal,

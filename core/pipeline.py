@@ -50,7 +50,7 @@ class PipelineOptions:
     solver: SolverOptions = field(default_factory=SolverOptions)
     bundle_adjustment: bool = True
     # after the first BA round, images that no triplet placed are registered from the model's points
-    # (refine.resection), and a model whose cameras all joined a larger one is left out
+    # (refine.resection)
     resection: bool = True
     seed: int = 0
 
@@ -373,8 +373,8 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
     """Bundle-adjust each model. Projective models are refined, upgraded to metric, then refined again.
 
     With `inputs` (and `options.resection`), the images that a model's points can place are registered
-    between the BA rounds (`refine.resection`), and a model whose cameras are all in a larger one is left
-    out. Then a camera that sees too few of its model's points is not registered, and a model left with
+    between the BA rounds (`refine.resection`). A model whose cameras are all in a larger one (that grew
+    so) is left out. Then a camera that sees too few of its model's points is not registered, and a model left with
     fewer than three cameras is left out (`refine.filtering`); when none is left, ReconstructionError.
     """
     from .refine.euclidean import bundle_adjust, shares_intrinsics
@@ -398,7 +398,8 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
             notes.append(f"{name} is left out: its cameras are all in a larger model")
             log.info("%s", notes[-1])
             continue
-        resect = (lambda m: _resect(m, inputs, options, name)) if inputs is not None and options.resection else (lambda m: m)
+        def resect(m: Model, name: str = name) -> Model:
+            return _resect(m, inputs, options, name) if inputs is not None and options.resection else m
         if not options.bundle_adjustment:
             m = resect(m)
         else:

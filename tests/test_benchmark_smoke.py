@@ -99,9 +99,10 @@ def test_auto_refuses_a_window_past_the_sequence():
 
 
 def test_photos_temple_ring_against_pycolmaps_own_pipeline(tmp_path):
-    out = bench("photos", data_path("middlebury_temple_ring"), "--data", "", "--threads", 1, "--out", tmp_path)
+    out = bench("photos", data_path("middlebury_temple_ring"), "--data", "", "--features", "opencv", "--threads", 1,
+                "--out", tmp_path)
     rows = json.loads((tmp_path / "results.json").read_text())["rows"]
-    assert [r["method"].split(" ")[0] for r in rows] == ["Linea", "GLOMAP"]
+    assert [r["method"].split(" ")[0] for r in rows] == ["Linea", "GLOMAP"] and "OpenCV SIFT" in rows[0]["method"]
     for r in rows:
         assert r["set"] == "middlebury_temple_ring" and r["reference"].endswith("templeSR_par.txt")
         assert r["registered"] >= 3 and r["observations"] >= 2 * r["points"] > 0

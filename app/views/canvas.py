@@ -227,6 +227,9 @@ class GraphCanvas(QGraphicsView):
     def clear_scene(self):
         self.scene().clear()
         self._auto_fit = True
+        # all of it: clearing exposes only the old items' area, and a repaint of that alone drew a middle
+        # slice of the placeholder ("n image folder and pres")
+        self.viewport().update()
 
     def set_placeholder(self, text: str) -> None:
         """The text shown while the scene is empty (it says what to do next)."""

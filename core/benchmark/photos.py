@@ -2,7 +2,7 @@
 
 Each folder runs as a user would run it: `linea reconstruct FOLDER` with the
 default options (a calibration file beside the images is used, else EXIF,
-else self-calibration), and, beside it, pycolmap's SIFT extraction,
+else self-calibration), once per SIFT extractor (`--features`), and, beside it, pycolmap's SIFT extraction,
 exhaustive matching and global mapping with pycolmap's defaults (which read
 EXIF but no calibration file). Both are timed from the image files to the
 finished model.
@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..evaluate import pose_errors
+from ..frontend.features import BACKENDS, FeatureOptions
 from ..frontend.run import FrontendOptions
 from ..io.images import list_images
 from ..pipeline import PipelineOptions, run
@@ -33,6 +34,7 @@ from .peers import run_peer
 from .reference import median_spacing, read_reference
 
 SHARED_SETS = ("sceaux_castle/images", "middlebury_temple_ring", "strecha_herzjesu_p8/images")
+EXTRACTORS = {"opencv": "OpenCV SIFT", "pycolmap": "COLMAP's SIFT"}
 
 
 def add_parser(sub):
@@ -40,6 +42,9 @@ def add_parser(sub):
     p.add_argument("folders", nargs="*", help="image folders to add to the shared sets")
     p.add_argument("--data", default="../shared/data", help="the shared data folder (its photo sets run too; "
                                                             "'' for none)")
+    p.add_argument("--features", nargs="+", default=list(BACKENDS), choices=list(BACKENDS),
+                   help="Linea's SIFT extractors, one row each")
+    p.add_argument("--no-resection", action="store_true", help="Linea without the resection of left-over images")
     p.add_argument("--no-glomap", action="store_true", help="Linea only")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
@@ -77,11 +82,12 @@ def linea_row(folder: Path, options: PipelineOptions, reference) -> dict:
     try:
         result = run(folder, options)
     except Exception as e:  # the set is not reconstructed: a failed row, not the end of the benchmark
-        return {"method": "Linea", "error": f"{type(e).__name__}: {e}", "seconds": time.perf_counter() - t0}
+        return {"method": f"Linea, {EXTRACTORS[options.frontend.features.backend]}", "error": f"{type(e).__name__}: {e}",
+                "seconds": time.perf_counter() - t0}
     seconds = time.perf_counter() - t0
     m = max(result.models, key=lambda m: m.n_registered)
     obs = m.registered[m.tracks.image]
-    row = {"method": f"Linea ({result.method.upper()})", "seconds": seconds, "registered": m.n_registered,
+    row = {"method": f"Linea {result.method.upper()}, {EXTRACTORS[options.frontend.features.backend]}", "seconds": seconds, "registered": m.n_registered,
            "images": m.n_images, "models": len(result.models), "points": len(m.points),
            "observations": int(obs.sum()), "reprojection_px": m.mean_reprojection_error(),
            "calibration": result.inputs.calibration_source}
@@ -109,31 +115,34 @@ def glomap_row(folder: Path, names: list[str], seed: int, timeout: float, refere
 COLUMNS = [("set", "set", 0), ("method", "method", 0), ("registered", "registered", 0), ("images", "of", 0),
            ("points", "points", 0), ("observations", "observations", 0), ("reprojection_px", "reproj. (px)", 3),
            ("focal_px", "focal (px)", 0), ("position_error_spacing", "pos. / spacing", 4),
-           ("rotation_error_deg", "rot. (deg)", 3), ("seconds", "time (s)", 1), ("error", "failed", 0)]
+           ("rotation_error_deg", "rot. (deg)", 3), ("seconds", "time (s)", 1),
+           ("error_ratio_vs_glomap", "err / GLOMAP", 2), ("time_ratio_vs_glomap", "time / GLOMAP", 2), ("error", "failed", 0)]
 
 
 def main(a) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    options = PipelineOptions(frontend=FrontendOptions(threads=a.threads), seed=a.seed)
+    configurations = [PipelineOptions(frontend=FrontendOptions(features=FeatureOptions(backend=b), threads=a.threads),
+                                      resection=not a.no_resection, seed=a.seed) for b in a.features]
     rows, sets = [], photo_sets(a.data, a.folders)
     for folder in sets:
         name = folder.name if folder.name != "images" else folder.parent.name
         names = list_images(folder).names
         reference = read_reference(folder, names)
-        found = [linea_row(folder, options, reference)]
-        if not a.no_glomap:
-            found.append(glomap_row(folder, names, a.seed, a.timeout, reference))
+        found = [linea_row(folder, options, reference) for options in configurations]
+        glomap = None if a.no_glomap else glomap_row(folder, names, a.seed, a.timeout, reference)
+        for r in found:
+            if glomap is not None and glomap.get("position_error") and "position_error" in r:
+                r["error_ratio_vs_glomap"] = r["position_error"] / glomap["position_error"]
+            if glomap is not None and glomap.get("seconds"):
+                r["time_ratio_vs_glomap"] = r["seconds"] / glomap["seconds"]
+        found += [glomap] if glomap is not None else []
         for r in found:
             r["set"] = name
             r["reference"] = None if reference is None else reference[2]
+            r["resection"] = not a.no_resection
             if "error" in r:
                 r["error"] = r["error"][:80]
-        glomap = found[-1] if not a.no_glomap else None
-        if glomap is not None and glomap.get("position_error"):
-            found[0]["error_ratio_vs_glomap"] = found[0].get("position_error", np.nan) / glomap["position_error"]
-        if glomap is not None and glomap.get("seconds"):
-            found[0]["time_ratio_vs_glomap"] = found[0]["seconds"] / glomap["seconds"]
         rows += found
         print(markdown_table(found, COLUMNS), flush=True)
         write_json(out / "results.json", {"seed": a.seed, "rows": rows})  # a long run cut short keeps what it has
