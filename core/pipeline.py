@@ -378,7 +378,7 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
     fewer than three cameras is left out (`refine.filtering`); when none is left, ReconstructionError.
     """
     from .refine.euclidean import bundle_adjust, shares_intrinsics
-    from .refine.filtering import MIN_MODEL_CAMERAS, clean, drop_weak_cameras, min_observations
+    from .refine.filtering import MIN_MODEL_CAMERAS, abnormal_cameras, clean, drop_weak_cameras, min_observations
 
     out, notes = [], []
     cameras = np.array([max(m.n_registered, 1) for m in models], float)
@@ -414,6 +414,16 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
             _span(progress, at(mid), at(1.0), f"{name}: bundle adjustment, round 2 of 2")
             m = bundle_adjust(m, refine_focal=refine_focal, radial=radial, cancel=cancel)
             m = clean(m, max_error_px=4.0)
+        abnormal = abnormal_cameras(m)
+        if abnormal.any():
+            f = np.median(0.5 * (m.K[abnormal, 0, 0] + m.K[abnormal, 1, 1]))
+            notes.append(f"{name}: {int(abnormal.sum())} camera(s) have a focal length (median {f:.3g} px) or lens term "
+                         "outside COLMAP's bounds (0.1 to 10 times the image's long side, |k| <= 1) and are not "
+                         "registered" + ("" if m.info.get("focal") else ": the self-calibration failed"))
+            log.warning("%s", notes[-1])
+            m = replace(m, registered=m.registered & ~abnormal, P=np.where(abnormal[:, None, None], np.nan, m.P))
+            if m.n_registered < MIN_MODEL_CAMERAS:
+                continue
         need = min_observations(focal_per_camera=refine_focal and not shares_intrinsics(m))
         kept = drop_weak_cameras(m, need)
         _span(progress, at(1.0), at(1.0), f"{name}: done")

@@ -112,6 +112,27 @@ def drop_weak_cameras(model: Model, min_obs: int) -> Model:
         m = replace(m, registered=m.registered & ~weak, P=P)
 
 
+# COLMAP's mapper filters images with abnormal camera parameters by these bounds (min_focal_length_ratio,
+# max_focal_length_ratio, max_extra_param): a focal length outside them, relative to the image's long side,
+# is no lens, and the model around it is degenerate (a self-calibration that collapsed to f ~ 0 still
+# reprojected at 0.37 px on the temple ring)
+MIN_FOCAL_RATIO = 0.1
+MAX_FOCAL_RATIO = 10.0
+MAX_RADIAL = 1.0
+
+
+def abnormal_cameras(model: Model) -> np.ndarray:
+    """(n,) the registered cameras whose focal length or lens term is outside COLMAP's bounds."""
+    if model.K is None or not model.metric:
+        return np.zeros(model.n_images, bool)
+    f = 0.5 * (model.K[:, 0, 0] + model.K[:, 1, 1]) / np.maximum(model.sizes.max(axis=1), 1.0)
+    bad = ~((f >= MIN_FOCAL_RATIO) & (f <= MAX_FOCAL_RATIO))
+    radial = model.info.get("radial")
+    if radial is not None:
+        bad |= ~(np.abs(np.asarray(radial, float)) <= MAX_RADIAL)
+    return model.registered & bad
+
+
 def _keep_points(m: Model, good: np.ndarray) -> Model:
     return Model(m.names, m.sizes, m.registered, m.P, m.points[good], m.tracks.select(good), K=m.K, R=m.R, C=m.C,
                  colors=None if m.colors is None else m.colors[good], metric=m.metric, info=m.info)

@@ -47,3 +47,23 @@ def test_a_model_of_a_handful_of_points_is_no_reconstruction():
     assert m.mean_reprojection_error() < 1e-9
     with pytest.raises(ReconstructionError, match="nothing was reconstructed"):
         pipeline.refine([m], PipelineOptions())
+
+
+def test_a_collapsed_focal_length_is_no_reconstruction():
+    """A degenerate metric model (f ~ 0, as a failed self-calibration gave on the temple ring) reprojects well, yet no
+    lens has it: COLMAP's bounds on f / long side leave its cameras out, and the report says why."""
+    from core.refine.filtering import MAX_FOCAL_RATIO, MIN_FOCAL_RATIO, abnormal_cameras
+
+    m = _model(1500)
+    assert not abnormal_cameras(m).any()
+    long_side = m.sizes.max(axis=1)
+    K = m.K.copy()
+    K[:, 0, 0] = K[:, 1, 1] = 0.5 * MIN_FOCAL_RATIO * long_side
+    bad = replace(m, K=K)
+    assert abnormal_cameras(bad).all()
+    K[:, 0, 0] = K[:, 1, 1] = 2 * MAX_FOCAL_RATIO * long_side
+    assert abnormal_cameras(replace(m, K=K)).all()
+    lens = replace(m, info={"radial": np.where(np.arange(m.n_images) == 2, -1.5, 0.0)})
+    assert list(np.flatnonzero(abnormal_cameras(lens))) == [2]
+    with pytest.raises(ReconstructionError, match="nothing was reconstructed"):
+        pipeline.refine([bad], PipelineOptions(bundle_adjustment=False))
