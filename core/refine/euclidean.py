@@ -22,6 +22,15 @@ from ..model import Model
 
 LOSSES = ("cauchy", "huber", "soft_l1", "trivial")
 
+# Ceres solves BA's reduced camera system directly (sparse Schur, CHOLMOD) up to this many images, and
+# iteratively (preconditioned CG) beyond. pycolmap switches at 1000 images, and past it the iterations grow
+# with a sequence's length: on a synthetic KITTI trajectory of 2000 cameras, 20 points each, the iterative
+# solver had not converged after 19 minutes where the direct one took 268 s (110 s at 1000 cameras). The
+# direct solver stays within memory while even a dense reduced matrix (6 parameters per camera, 8 bytes each)
+# fits in SCHUR_MEMORY_BYTES; the fill-in of a real one is far below that.
+SCHUR_MEMORY_BYTES = 2 * 1024 ** 3
+MAX_DIRECT_SOLVER_IMAGES = int(np.sqrt(SCHUR_MEMORY_BYTES / 8.0) // 6)  # 2730
+
 
 def _run_cancellable(solve, token, cancel) -> None:
     """Run Ceres on a worker thread so that the caller stays able to stop it.
@@ -101,6 +110,7 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
     options.ceres.solver_options.max_num_iterations = int(max_iterations)
     options.ceres.solver_options.num_threads = int(num_threads)
     options.ceres.solver_options.function_tolerance = 1e-8
+    options.ceres.max_num_images_direct_sparse_cpu_solver = MAX_DIRECT_SOLVER_IMAGES
 
     before = model.mean_reprojection_error()
     token = pycolmap.CancellationToken()

@@ -17,8 +17,6 @@ inliers within 4 px, and at least a quarter of its correspondences.
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import cv2
 import numpy as np
 
@@ -161,9 +159,8 @@ def _with_cameras(model: Model, new: list, graph: ViewGraph, tracks: Tracks) -> 
         for i in idx:  # a loop over images, not points
             o = t.image == i
             xy[o] = through_lens(xy[o], K[i], radial[i], distort=False)
-    t = replace(t, xy=xy)
-    ok = np.all(np.isfinite(xy), axis=1)
-    t = Tracks(t.track[ok], t.image[ok], t.keypoint[ok], t.xy[ok], t.n_tracks)
+    ok = np.all(np.isfinite(xy), axis=1)  # beyond the lens model's fold
+    t = Tracks(t.track[ok], t.image[ok], t.keypoint[ok], xy[ok], t.n_tracks)
     X = to_euclidean(triangulate(P, t, registered)[0])
     finite = np.all(np.isfinite(X), axis=1)
     t, X = t.select(finite), X[finite]
