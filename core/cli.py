@@ -59,6 +59,7 @@ class StageProgress:
 
 def _reconstruct_parser(sub):
     from .averaging.admm import ESSENTIAL_CONSTRAINTS, AveragingOptions
+    from .frontend.features import BACKENDS, FeatureOptions
     from .graph.cover import CoverOptions
     from .pipeline import REFINE_FOCAL, PipelineOptions
     from .solver import REFINE_STEPS, VIRTUAL_CAMERAS, SolverOptions
@@ -72,7 +73,7 @@ def _reconstruct_parser(sub):
     cal.add_argument("--calibration", help="KITTI calib.txt, 3x3 K.txt, or COLMAP cameras.txt/cameras.bin")
     cal.add_argument("--focal", type=float, help="focal length in pixels (principal point at the image centre)")
     cal.add_argument("--uncalibrated", action="store_true", help="ignore any intrinsics: projective reconstruction + self-calibration")
-    p.add_argument("--features", default="opencv", choices=["opencv", "pycolmap"],
+    p.add_argument("--features", default=FeatureOptions.backend, choices=BACKENDS,
                    help="SIFT extractor: OpenCV's (default, fast) or COLMAP's (more matches on small or low-contrast "
                         "photos, 2 to 5 times the front end's time)")
     p.add_argument("--pairing", default="sequential", choices=["sequential", "exhaustive"])

@@ -378,7 +378,8 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
     fewer than three cameras is left out (`refine.filtering`); when none is left, ReconstructionError.
     """
     from .refine.euclidean import bundle_adjust, shares_intrinsics
-    from .refine.filtering import MIN_MODEL_CAMERAS, abnormal_cameras, clean, drop_weak_cameras, min_observations
+    from .refine.filtering import (MIN_MODEL_CAMERAS, abnormal_cameras, clean, drop_weak_cameras, min_observations,
+                                   unregister)
 
     out, notes = [], []
     cameras = np.array([max(m.n_registered, 1) for m in models], float)
@@ -421,7 +422,7 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
                          "outside COLMAP's bounds (0.1 to 10 times the image's long side, |k| <= 1) and are not "
                          "registered" + ("" if m.info.get("focal") else ": the self-calibration failed"))
             log.warning("%s", notes[-1])
-            m = replace(m, registered=m.registered & ~abnormal, P=np.where(abnormal[:, None, None], np.nan, m.P))
+            m = unregister(m, abnormal)
             if m.n_registered < MIN_MODEL_CAMERAS:
                 continue
         need = min_observations(focal_per_camera=refine_focal and not shares_intrinsics(m))

@@ -107,9 +107,14 @@ def drop_weak_cameras(model: Model, min_obs: int) -> Model:
         weak = m.registered & (counts < min_obs)
         if not weak.any():
             return m
-        P = m.P.copy()
-        P[weak] = np.nan
-        m = replace(m, registered=m.registered & ~weak, P=P)
+        m = unregister(m, weak)
+
+
+def unregister(model: Model, cameras: np.ndarray) -> Model:
+    """`model` with the cameras flagged in `cameras` (n,) no longer registered (their P NaN)."""
+    P = model.P.copy()
+    P[cameras] = np.nan
+    return replace(model, registered=model.registered & ~cameras, P=P)
 
 
 # COLMAP's mapper filters images with abnormal camera parameters by these bounds (min_focal_length_ratio,

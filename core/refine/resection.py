@@ -49,7 +49,7 @@ def register_remaining(model: Model, graph: ViewGraph, tracks: Tracks, seed: int
         new = _resect_round(model, tracks, X, seed)
         if not new:
             break
-        added += [j for j, _, _ in new]
+        added += [j for j, *_ in new]
         model = _with_cameras(model, new, graph, tracks)
         g_of_track = _global_ids(model.tracks, tracks)
     return model, added
@@ -88,8 +88,9 @@ def _radial(model: Model, j: int) -> float | None:
     return float(r[j]) if model.registered[j] else float(np.median(r[model.registered]))
 
 
-def _resect_round(model: Model, tracks: Tracks, X: np.ndarray, seed: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
-    """(image, R, C) of each unregistered image that resection accepts, from the points X (per global track)."""
+def _resect_round(model: Model, tracks: Tracks, X: np.ndarray, seed: int) -> list[tuple]:
+    """(image, R, C, K, lens term or None) of each unregistered image that resection accepts, from the points X
+    (per global track)."""
     seen = ~model.registered[tracks.image] & np.all(np.isfinite(X[tracks.track]), axis=1)
     counts = np.bincount(tracks.image[seen], minlength=model.n_images)
     candidates = np.flatnonzero(counts >= MIN_INLIERS)
@@ -107,7 +108,7 @@ def _resect_round(model: Model, tracks: Tracks, X: np.ndarray, seed: int) -> lis
             continue
         pose = _absolute_pose(pts[good], xy[good], K, seed)
         if pose is not None and pose[2] >= max(MIN_INLIERS, MIN_INLIER_RATIO * good.sum()):
-            out.append((int(j), pose[0], pose[1]))
+            out.append((int(j), pose[0], pose[1], K, k))
     return out
 
 
@@ -143,10 +144,10 @@ def _with_cameras(model: Model, new: list, graph: ViewGraph, tracks: Tracks) -> 
     R, C, P = model.R.copy(), model.C.copy(), model.P.copy()
     info = dict(model.info)
     radial = None if info.get("radial") is None else np.asarray(info["radial"], float).copy()
-    for j, Rj, Cj in new:
-        K[j] = _camera_K(model, j)
+    for j, Rj, Cj, Kj, kj in new:
+        K[j] = Kj
         if radial is not None:
-            radial[j] = _radial(model, j)
+            radial[j] = kj
         registered[j] = True
         R[j], C[j] = Rj, Cj
     idx = np.flatnonzero(registered)
