@@ -1,8 +1,16 @@
 """Point tracks: union-find over the pairwise inlier matches.
 
-A track is one scene point seen in several images. Tracks that would use two
-different keypoints of the same image are inconsistent (a wrong match
-somewhere) and are rejected whole.
+A track is one scene point seen in several images. A component that holds
+two different keypoints of one image has a wrong match somewhere. A wrong
+match that passed a pair's RANSAC chains two points' tracks together, and
+chains of them grow into giant components: on a 300-frame KITTI trajectory
+(10 % outlier matches, 0.2 % of them surviving RANSAC) one component held
+630,000 keypoints, and rejecting the inconsistent components whole threw
+away 73 % of the matched keypoints. Inside such components, only matches
+that close a triangle (both keypoints matched to a common third one) are
+kept: a wrong match almost never does (2 of 13,657 did there, against 7,000
+dropped right ones of 5.8 million). Components still inconsistent after
+that are rejected whole.
 """
 
 from __future__ import annotations
@@ -10,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .viewgraph import ViewGraph
@@ -64,20 +72,16 @@ def build_tracks(graph: ViewGraph, min_length: int = 2) -> Tracks:
     if not a_parts:
         return Tracks(*(np.zeros(0, dtype=int) for _ in range(3)), np.zeros((0, 2)), 0)
     a, b = np.concatenate(a_parts), np.concatenate(b_parts)
-    adj = coo_matrix((np.ones(len(a)), (a, b)), shape=(n_nodes, n_nodes))
-    _, label = connected_components(adj, directed=False)
-    used = np.zeros(n_nodes, dtype=bool)
-    used[a] = True
-    used[b] = True
-    nodes = np.flatnonzero(used)
-    image = np.searchsorted(offsets, nodes, side="right") - 1
+    nodes, image, label, consistent = _components(a, b, offsets, graph.n_images)
+    inside = ~consistent[label[a]]
+    if inside.any():  # of the inconsistent components, keep the matches that close a triangle
+        keep = ~inside
+        keep[np.flatnonzero(inside)[_closes_triangle(a[inside], b[inside], n_nodes)]] = True
+        a, b = a[keep], b[keep]
+        nodes, image, label, consistent = _components(a, b, offsets, graph.n_images)
     comp = label[nodes]
-    # A component is a valid track if no image appears twice in it.
-    key = comp.astype(np.int64) * graph.n_images + image
-    uniq_key = np.unique(key)
-    per_comp = np.bincount(uniq_key // graph.n_images, minlength=label.max() + 1)
-    size = np.bincount(comp, minlength=label.max() + 1)
-    good = (per_comp == size) & (size >= min_length)
+    size = np.bincount(comp, minlength=len(consistent))
+    good = consistent & (size >= min_length)
     m = good[comp]
     nodes, image, comp = nodes[m], image[m], comp[m]
     ids, track = np.unique(comp, return_inverse=True)
@@ -86,6 +90,35 @@ def build_tracks(graph: ViewGraph, min_length: int = 2) -> Tracks:
     keypoint = nodes - offsets[image]
     xy = np.concatenate(graph.keypoints)[nodes] if n_nodes else np.zeros((0, 2))
     return Tracks(track, image, keypoint, xy, len(ids))
+
+
+def _components(a: np.ndarray, b: np.ndarray, offsets: np.ndarray, n_images: int):
+    """The keypoint nodes that the matches (a, b) use, their images, every node's component label, and
+    which components hold no image twice."""
+    n_nodes = int(offsets[-1])
+    used = np.zeros(n_nodes, dtype=bool)
+    used[a] = True
+    used[b] = True
+    nodes = np.flatnonzero(used)
+    image = np.searchsorted(offsets, nodes, side="right") - 1
+    _, label = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(n_nodes, n_nodes)), directed=False)
+    comp = label[nodes]
+    images_in = np.bincount(np.unique(comp.astype(np.int64) * n_images + image) // n_images, minlength=label.max() + 1)
+    return nodes, image, label, images_in == np.bincount(comp, minlength=label.max() + 1)
+
+
+def _closes_triangle(a: np.ndarray, b: np.ndarray, n_nodes: int, chunk: int = 500_000) -> np.ndarray:
+    """Whether each match (a, b) closes a triangle: a and b both matched to some third keypoint.
+
+    Row-wise products of the sparse adjacency, a chunk of matches at a time (a keypoint has a
+    handful of matches, so each chunk costs its matches times that handful).
+    """
+    A = csr_matrix((np.ones(2 * len(a), np.int32), (np.r_[a, b], np.r_[b, a])), shape=(n_nodes, n_nodes))
+    out = np.zeros(len(a), bool)
+    for s in range(0, len(a), chunk):  # a loop over chunks, for memory
+        u, v = a[s:s + chunk], b[s:s + chunk]
+        out[s:s + chunk] = np.asarray(A[u].multiply(A[v]).sum(axis=1)).ravel() > 0
+    return out
 
 
 def triplet_correspondences(tracks: Tracks, triplets: np.ndarray, max_per_triplet: int = 300,
