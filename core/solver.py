@@ -496,6 +496,12 @@ def _averaged_rotations(ids: np.ndarray, R: np.ndarray, i: np.ndarray, j: np.nda
     return average_rotations(R, pos[both, 0], pos[both, 1], R_ij[both])[0]
 
 
+# The re-solve's camera system couples every two cameras of a track, so its cost grows with the square
+# of the tracks' lengths: on a 2000-camera KITTI trajectory, once the tracks of inconsistent components were
+# kept (71 views each on average), it ran past 20 minutes. Ten views spread along each track keep its span.
+RESOLVE_VIEWS_PER_TRACK = 10
+
+
 def _centres_from_tracks(K, R, C, ids: np.ndarray, t: Tracks, X: np.ndarray,
                          bearing_start: bool = False) -> np.ndarray | None:
     """The registered cameras' centres re-solved from all tracks with their rotations fixed.
@@ -505,7 +511,7 @@ def _centres_from_tracks(K, R, C, ids: np.ndarray, t: Tracks, X: np.ndarray,
     """
     local = -np.ones(len(K), int)
     local[ids] = np.arange(len(ids))
-    t_local = Tracks(t.track, local[t.image], t.keypoint, t.xy, t.n_tracks)
+    t_local = Tracks(t.track, local[t.image], t.keypoint, t.xy, t.n_tracks).thinned(RESOLVE_VIEWS_PER_TRACK)
     try:
         C_new = refine_positions(R[ids], C[ids], K[ids], t_local, X, bearing_start=bearing_start)[0]
     except (RuntimeError, np.linalg.LinAlgError) as e:  # SuperLU: "Factor is exactly singular"

@@ -51,6 +51,22 @@ class Tracks:
         t = Tracks(self.track[m], self.image[m], self.keypoint[m], self.xy[m], self.n_tracks)
         return t.select(t.lengths >= min_length)
 
+    def thinned(self, max_views: int) -> "Tracks":
+        """At most `max_views` observations per track, spread evenly along it (first and last kept).
+
+        For solvers whose cost grows with the square of a track's length (a Schur complement couples
+        every pair of cameras that see a point): the ends of a long track still tie its whole span.
+        """
+        order = np.argsort(self.track, kind="stable")
+        L = self.lengths
+        start = np.r_[0, np.cumsum(L)[:-1]]
+        r = np.empty(len(order), np.int64)
+        r[order] = np.arange(len(order)) - start[self.track[order]]
+        n, m = L[self.track].astype(np.int64) - 1, max(int(max_views), 2) - 1
+        k = (r * m + n // 2) // np.maximum(n, 1)  # the nearest of m + 1 evenly spaced ranks, then back
+        keep = (n < max_views) | ((k * n + m // 2) // m == r)
+        return Tracks(self.track[keep], self.image[keep], self.keypoint[keep], self.xy[keep], self.n_tracks)
+
     def visibility(self, n_images: int) -> np.ndarray:
         """Dense (n_images, n_tracks) observation index, -1 where not seen."""
         v = -np.ones((n_images, self.n_tracks), dtype=int)

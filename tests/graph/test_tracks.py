@@ -65,3 +65,16 @@ def test_wrong_matches_that_close_a_triangle_still_reject_their_component():
     t = build_tracks(replace(graph, inliers=inliers))
     kept = _as_sets(t)
     assert kept == _as_sets(t0) - {s for s in _as_sets(t0) if (0, kp[(0, A)]) in s or (2, kp[(2, C)]) in s}
+
+
+def test_thinned_tracks_keep_their_ends_and_spread_the_rest_evenly():
+    from core.graph.tracks import Tracks
+
+    lengths = np.array([3, 10, 11, 71])
+    track = np.repeat(np.arange(4), lengths)
+    image = np.concatenate([np.arange(n) for n in lengths])
+    t = Tracks(track, image, image, np.zeros((len(image), 2)), 4).thinned(10)
+    assert t.lengths.tolist() == [3, 10, 10, 10]
+    long = t.image[t.track == 3]
+    assert long[0] == 0 and long[-1] == 70 and np.ptp(np.diff(long)) <= 1  # ends kept, even steps
+    assert np.array_equal(t.image[t.track == 1], np.arange(10))  # short enough: untouched
