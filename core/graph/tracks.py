@@ -4,7 +4,7 @@ A track is one scene point seen in several images. A component that holds
 two different keypoints of one image has a wrong match somewhere. A wrong
 match that passed a pair's RANSAC chains two points' tracks together, and
 chains of them grow into giant components: on a 300-frame KITTI trajectory
-(10 % outlier matches, 0.2 % of them surviving RANSAC) one component held
+(10 % outlier matches; 0.2 % of the matches that RANSAC kept were wrong) one component held
 630,000 keypoints, and rejecting the inconsistent components whole threw
 away 73 % of the matched keypoints. Inside such components, only matches
 that close a triangle (both keypoints matched to a common third one) are
