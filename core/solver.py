@@ -504,7 +504,7 @@ RESOLVE_VIEWS_PER_TRACK = 10
 
 def _centres_from_tracks(K, R, C, ids: np.ndarray, t: Tracks, X: np.ndarray,
                          bearing_start: bool = False) -> np.ndarray | None:
-    """The registered cameras' centres re-solved from all tracks (at most ten views of each), rotations fixed.
+    """The registered cameras' centres re-solved from all tracks (RESOLVE_VIEWS_PER_TRACK views of each), rotations fixed.
 
     None when the solve breaks down numerically (a singular system: a camera
     the tracks hardly reach); the stitched centres then stand.

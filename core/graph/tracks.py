@@ -4,9 +4,9 @@ A track is one scene point seen in several images. A component that holds
 two different keypoints of one image has a wrong match somewhere. A wrong
 match that passed a pair's RANSAC chains two points' tracks together, and
 chains of them grow into giant components: on a 300-frame KITTI trajectory
-(10 % outlier matches; 0.2 % of the matches that RANSAC kept were wrong) one component held
-630,000 keypoints, and rejecting the inconsistent components whole threw
-away 73 % of the matched keypoints. Inside such components, only matches
+(10 % outlier matches; 0.2 % of the matches that RANSAC kept were wrong)
+one component held 630,000 keypoints, and rejecting the inconsistent
+components whole threw away 73 % of the matched keypoints. Inside such components, only matches
 that close a triangle (both keypoints matched to a common third one) are
 kept: a wrong match almost never does (2 of 13,657 did there, against 7,000
 dropped right ones of 5.8 million). Components still inconsistent after
@@ -64,7 +64,7 @@ class Tracks:
         r[order] = np.arange(len(order)) - start[self.track[order]]
         n, m = L[self.track].astype(np.int64) - 1, max(int(max_views), 2) - 1
         k = (r * m + n // 2) // np.maximum(n, 1)  # the nearest of m + 1 evenly spaced ranks, then back
-        keep = (n < max_views) | ((k * n + m // 2) // m == r)
+        keep = (n <= m) | ((k * n + m // 2) // m == r)
         return Tracks(self.track[keep], self.image[keep], self.keypoint[keep], self.xy[keep], self.n_tracks)
 
     def visibility(self, n_images: int) -> np.ndarray:

@@ -4,7 +4,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from core.graph.tracks import build_tracks
+from core.graph.tracks import Tracks, build_tracks
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 
 
@@ -68,8 +68,6 @@ def test_wrong_matches_that_close_a_triangle_still_reject_their_component():
 
 
 def test_thinned_tracks_keep_their_ends_and_spread_the_rest_evenly():
-    from core.graph.tracks import Tracks
-
     lengths = np.array([3, 10, 11, 71])
     track = np.repeat(np.arange(4), lengths)
     image = np.concatenate([np.arange(n) for n in lengths])
