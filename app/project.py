@@ -3,7 +3,7 @@
 A project folder holds
 
     linea-project.json   format version, input path, settings (PipelineOptions as JSON)
-    result.pickle        the last finished `core.pipeline.Result` (versioned header + pickle)
+    result.npz           the last finished `core.pipeline.Result`, as data (`core.io.archive`)
     database.db (+ .linea.json, .colors.npz)   core's feature/match cache (`core.pipeline.cache_path`)
 
 Reopening a project shows the last result without recomputing, and a rerun
@@ -11,12 +11,12 @@ reuses the cached features and matches. Before a project is saved, the
 session works in a per-input cache folder (`session_folder`), so even an
 unsaved session never matches the same images twice.
 
-The result is pickled: it is the exact object the views show, with nothing
-lost in translation. A pickle runs code when loaded, so, as with any
-document format of this kind, open only projects you trust. The header
-records the format and Linea versions; a result from another format
-version is not loaded (the settings still are), and the user is told to
-run again.
+A project sent by a colleague or downloaded with a paper must be safe to
+open, so the result is saved as JSON and plain arrays, never as a pickle:
+reading it builds only the dataclasses of `core.pipeline.RESULT_TYPES`.
+Projects of format 1 (a pickled result) are not read back: their settings
+are, and the user is told to run again. A result saved by another format
+version is treated the same way.
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import pickle
 import shutil
 import tempfile
 import time
@@ -32,13 +31,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from core import __version__
-from core.pipeline import CACHE_FILES, PipelineOptions, Result, cache_path
+from core.io import archive
+from core.pipeline import CACHE_FILES, RESULT_TYPES, PipelineOptions, Result, cache_path
 
 from .options_io import options_from_dict, options_to_dict
 
 PROJECT_FILE = "linea-project.json"
-RESULT_FILE = "result.pickle"
-FORMAT_VERSION = 1
+RESULT_FILE = "result.npz"
+FORMAT_VERSION = 2
+PICKLED_RESULT = "result.pickle"  # format 1, never unpickled
 RESULT_MAGIC = "linea-result"
 
 
@@ -112,11 +113,11 @@ def save_project(folder: str | Path, input_path: str | Path | None, options: Pip
             rel = None
         meta["input"] = {"absolute": str(p), "relative": rel}
     if result is not None:
-        _atomic_write(folder / RESULT_FILE, lambda f: pickle.dump(
-            {"magic": RESULT_MAGIC, "format": FORMAT_VERSION, "linea_version": __version__, "result": result},
-            f, protocol=pickle.HIGHEST_PROTOCOL))
+        header = {"magic": RESULT_MAGIC, "format": FORMAT_VERSION, "linea_version": __version__}
+        _atomic_write(folder / RESULT_FILE, lambda f: archive.save(f, result, header))
     else:
         (folder / RESULT_FILE).unlink(missing_ok=True)
+    (folder / PICKLED_RESULT).unlink(missing_ok=True)  # an older version's result, now replaced
     _atomic_write(folder / PROJECT_FILE, lambda f: f.write(json.dumps(meta, indent=2).encode()))
     return folder
 
@@ -131,7 +132,7 @@ def load_project(folder: str | Path) -> Project:
         meta = json.loads(meta_path.read_text())
     except (OSError, ValueError) as e:
         raise ProjectError(f"{meta_path}: unreadable project file ({e})") from None
-    if not isinstance(meta, dict) or "format" not in meta:
+    if not isinstance(meta, dict) or type(meta.get("format")) is not int:
         raise ProjectError(f"{meta_path}: not a Linea project file")
     warnings: list[str] = []
     if meta["format"] > FORMAT_VERSION:
@@ -146,7 +147,7 @@ def load_project(folder: str | Path) -> Project:
         warnings.append(f"the project's input {meta['input'].get('absolute')} no longer exists")
     result = None
     if meta.get("result"):
-        result, why = _load_result(folder / meta["result"])
+        result, why = _load_result(folder / Path(str(meta["result"])).name)
         if why:
             warnings.append(why)
     return Project(folder, input_path, options, result, warnings, meta.get("saved_at", ""))
@@ -165,21 +166,21 @@ def _resolve_input(folder: Path, entry) -> Path | None:
 
 
 def _load_result(path: Path) -> tuple[Result | None, str]:
+    if path.name == PICKLED_RESULT:
+        return None, ("the saved result is a pickle from an older Linea, which is not opened because a pickle "
+                      "can run code; the settings were kept: run again to recompute it")
     if not path.is_file():
         return None, f"the saved result {path.name} is missing; run again to recompute it"
     try:
         with open(path, "rb") as f:
-            data = pickle.load(f)
-    except Exception as e:  # classes renamed, truncated file...
-        return None, f"the saved result could not be read ({type(e).__name__}: {e}); run again to recompute it"
-    if not isinstance(data, dict) or data.get("magic") != RESULT_MAGIC:
+            header, result = archive.load(f, RESULT_TYPES)
+    except archive.ArchiveError as e:
+        return None, f"the saved result could not be read ({e}); run again to recompute it"
+    if header.get("magic") != RESULT_MAGIC or not isinstance(result, Result):
         return None, "the saved result is not a Linea result; run again to recompute it"
-    if data.get("format") != FORMAT_VERSION:
-        return None, (f"the saved result has format {data.get('format')} (this Linea reads {FORMAT_VERSION}); "
+    if header.get("format") != FORMAT_VERSION:
+        return None, (f"the saved result has format {header.get('format')} (this Linea reads {FORMAT_VERSION}); "
                       "run again to recompute it")
-    result = data.get("result")
-    if not isinstance(result, Result):
-        return None, "the saved result is not a Linea result; run again to recompute it"
     return result, ""
 
 

@@ -18,9 +18,14 @@ from typing import Callable
 import numpy as np
 
 from . import __version__
+from .averaging.admm import AveragingOptions, AveragingResult
+from .averaging.nview import PairBlocks
+from .averaging.virtual import VirtualCameras
 from .errors import Cancelled, InputError, ReconstructionError
+from .frontend.features import FeatureOptions
+from .frontend.matching import MatchOptions
 from .frontend.run import FrontendOptions
-from .graph.cover import TripletCover, build_cover
+from .graph.cover import CoverOptions, TripletCover, build_cover
 from .graph.tracks import Tracks, build_tracks
 from .graph.viewgraph import ViewGraph
 from .model import Model
@@ -127,6 +132,12 @@ class Result:
         tri = dict(self.cover.summary(), virtual_cameras=0 if v is None else int(v.n))
         return build_report(self.method, self.calibrated, g.n_images, n_reg, err, err0, self.timings, tri,
                             version=__version__, **extra)
+
+
+# The dataclasses a Result is made of: all that a saved result (`core.io.archive`) may name.
+RESULT_TYPES = (Result, Inputs, PipelineOptions, FrontendOptions, FeatureOptions, MatchOptions, SolverOptions,
+                CoverOptions, AveragingOptions, ViewGraph, Tracks, TripletCover, Averaged, PairBlocks,
+                AveragingResult, VirtualCameras, Model)
 
 
 def _mean_error(models: list[Model]) -> float:

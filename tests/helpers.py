@@ -1,4 +1,4 @@
-"""Small helpers the tests share: run the solver on a synthetic scene."""
+"""Small helpers the tests share: run the solver on a synthetic scene, compare results field by field."""
 
 from __future__ import annotations
 
@@ -45,3 +45,28 @@ def true_reprojection_error(scene, model) -> float:
 
 def mean_baseline(scene) -> float:
     return float(np.linalg.norm(np.diff(scene.C, axis=0), axis=1).mean())
+
+
+def assert_same_tree(a, b, path: str = "value") -> None:
+    """`a` and `b` equal all the way down, types included (dataclasses, containers, arrays, NaN)."""
+    import dataclasses
+
+    assert type(a) is type(b), f"{path}: {type(a).__name__} against {type(b).__name__}"
+    if dataclasses.is_dataclass(a):
+        for f in dataclasses.fields(a):
+            assert_same_tree(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}")
+    elif isinstance(a, dict):
+        assert list(a) == list(b), path
+        for k in a:
+            assert_same_tree(a[k], b[k], f"{path}[{k!r}]")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same_tree(x, y, f"{path}[{i}]")
+    elif isinstance(a, np.ndarray):
+        assert a.dtype == b.dtype and a.shape == b.shape, path
+        assert np.array_equal(a, b, equal_nan=a.dtype.kind in "fc"), path
+    elif isinstance(a, float) and np.isnan(a):
+        assert np.isnan(b), path
+    else:
+        assert a == b, f"{path}: {a!r} against {b!r}"

@@ -16,6 +16,7 @@ from app.options_io import options_from_dict, options_to_dict
 from app.staging import first_stage_to_run
 from app_helpers import synthetic_result
 from core.pipeline import PipelineOptions
+from tests.helpers import assert_same_tree
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +120,8 @@ def test_project_round_trip(mixed, tmp_path):
     project.save_project(folder, inp, mixed.options, mixed)
     p = project.load_project(folder)
     assert p.warnings == [] and p.options == mixed.options and p.input_path == inp.resolve()
-    assert p.result is not None and p.result.cover.summary() == mixed.cover.summary()
+    assert_same_tree(mixed, p.result)  # every field and array, as it was
+    assert not (folder / "result.pickle").exists()
     # moved together with its input, the project still finds it (relative path)
     moved = tmp_path / "moved"
     moved.mkdir()
@@ -136,6 +138,35 @@ def test_truncated_result_is_a_warning_not_a_crash(mixed, tmp_path):
     f.write_bytes(f.read_bytes()[:100])
     p = project.load_project(tmp_path / "p")
     assert p.result is None and "could not be read" in p.warnings[0] and p.options == mixed.options
+
+
+def test_opening_a_project_from_a_stranger_runs_no_code(mixed, tmp_path):
+    """Issue 17 item 5: a project of format 1 (a pickled result) keeps its settings, and its pickle is never loaded."""
+    import json
+    import pickle
+
+    marker = tmp_path / "ran"
+
+    class Trap:
+        def __reduce__(self):
+            return (Path.touch, (marker,))
+
+    folder = tmp_path / "p"
+    project.save_project(folder, None, mixed.options, mixed)
+    meta = json.loads((folder / project.PROJECT_FILE).read_text())
+    meta.update(format=1, result="result.pickle")
+    (folder / project.PROJECT_FILE).write_text(json.dumps(meta))
+    (folder / "result.pickle").write_bytes(pickle.dumps({"magic": "linea-result", "format": 1, "result": Trap()}))
+    p = project.load_project(folder)
+    assert p.result is None and p.options == mixed.options
+    assert "pickle" in p.warnings[0] and "settings were kept" in p.warnings[0]
+    # the same trap inside the new format's file
+    meta["result"] = project.RESULT_FILE
+    (folder / project.PROJECT_FILE).write_text(json.dumps(meta))
+    np.savez(folder / project.RESULT_FILE, outline=np.array("{}"), a0=np.array([Trap()], dtype=object))
+    p = project.load_project(folder)
+    assert p.result is None and "could not be read" in p.warnings[0]
+    assert not marker.exists()
 
 
 def test_session_folder_is_per_input(tmp_path, monkeypatch):

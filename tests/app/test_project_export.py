@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import pickle
 import time
 from pathlib import Path
 from dataclasses import replace
@@ -14,6 +13,8 @@ from PySide6.QtGui import QImage
 from app import project as projects
 from app.staging import first_stage_to_run
 from app_helpers import make_window, pixel_std, wait_until
+from core.io import archive
+from core.pipeline import RESULT_TYPES
 
 pytestmark = pytest.mark.gui
 
@@ -55,11 +56,8 @@ def test_save_and_reopen_shows_the_last_result_without_recomputing(finished, tmp
 def test_project_from_another_format_keeps_the_settings(themed_app, finished, tmp_path):
     folder = tmp_path / "old"
     projects.save_project(folder, finished.input_path, finished.result.options, finished.result)
-    with open(folder / projects.RESULT_FILE, "rb") as f:
-        data = pickle.load(f)
-    data["format"] = 99
-    with open(folder / projects.RESULT_FILE, "wb") as f:
-        pickle.dump(data, f)
+    header, result = archive.load(folder / projects.RESULT_FILE, RESULT_TYPES)
+    archive.save(folder / projects.RESULT_FILE, result, dict(header, format=99))
     meta = json.loads((folder / projects.PROJECT_FILE).read_text())
     meta["settings"]["frobnicate"] = 3
     (folder / projects.PROJECT_FILE).write_text(json.dumps(meta))
