@@ -13,7 +13,7 @@ def main(argv: list[str] | None = None) -> int:
         from core.cli import main as cli_main
 
         return cli_main(argv)
-    from .main_window import launch  # Qt is imported only for the GUI
+    from .launcher import launch  # Qt is imported only for the GUI
 
     return launch(argv)
 

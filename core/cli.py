@@ -1,9 +1,9 @@
 """`linea reconstruct` and `linea benchmark`: the command-line contract of EVALUATION.md.
 
 User errors (bad input, nothing to reconstruct, Ctrl-C) end in one line on
-stderr and a non-zero exit code, never in a traceback:
-2 bad input, 3 nothing to reconstruct, 4 internal error (the traceback goes
-to a log file), 130 cancelled.
+stderr and a non-zero exit code (the table in `core.errors`), never in a
+traceback. `linea --help` imports no solver module, so it answers at once:
+each subcommand's options are built only when that subcommand runs.
 """
 
 from __future__ import annotations
@@ -15,12 +15,10 @@ import shutil
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
-from .errors import Cancelled, InputError, LineaError, ReconstructionError
-
-EXIT_INPUT, EXIT_RECONSTRUCTION, EXIT_INTERNAL, EXIT_CANCELLED = 2, 3, 4, 130
+from .errors import (EXIT_CANCELLED, EXIT_INPUT, EXIT_INTERNAL, EXIT_OK, EXIT_RECONSTRUCTION, Cancelled, InputError,
+                     LineaError, ReconstructionError)
 
 
 class StageProgress:
@@ -57,14 +55,31 @@ class StageProgress:
         self.stage = None
 
 
-def _reconstruct_parser(sub):
+def _parser(command: str | None) -> argparse.ArgumentParser:
+    """The command line; only `command`'s own options are built, since they import the modules whose defaults
+    they show."""
+    parser = argparse.ArgumentParser(prog="linea", description="Global structure from motion for collinear cameras.",
+                                     epilog="Without a subcommand, `linea [PATH]` opens the desktop application "
+                                            "(`linea-gui --help` lists its options).")
+    sub = parser.add_subparsers(dest="command", required=True)
+    reconstruct_parser = sub.add_parser("reconstruct", help="reconstruct an image folder, a COLMAP database or a track file")
+    benchmark_parser = sub.add_parser("benchmark", help="measure Linea against its peers")
+    if command == "reconstruct":
+        _reconstruct_arguments(reconstruct_parser)
+    elif command == "benchmark":
+        from .benchmark.cli import add_arguments
+
+        add_arguments(benchmark_parser)
+    return parser
+
+
+def _reconstruct_arguments(p):
     from .averaging.admm import ESSENTIAL_CONSTRAINTS, AveragingOptions
     from .frontend.features import BACKENDS, FeatureOptions
     from .graph.cover import CoverOptions
     from .pipeline import REFINE_FOCAL, PipelineOptions
     from .solver import REFINE_STEPS, VIRTUAL_CAMERAS, SolverOptions
 
-    p = sub.add_parser("reconstruct", help="reconstruct an image folder, a COLMAP database or a track file")
     p.add_argument("input", help="image folder, COLMAP database (.db) or track file (.mat)")
     p.add_argument("--out", required=True, help="output folder (report.json, cameras.json, sparse/, points.ply)")
     p.add_argument("--method", default="auto", choices=["auto", "vc", "r4", "gpsfm", "gesfm"],
@@ -161,7 +176,7 @@ def reconstruct(a) -> int:
           f"{r['triplets']['virtual_cameras']} virtual cameras), {r['timings_s']['total']:.1f} s -> {out}")
     for note in result.notes:
         print(f"note: {note}")
-    return 0
+    return EXIT_OK
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -169,13 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     # machine made a 770 x 770 Cholesky 100x slower with the default thread pool
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    parser = argparse.ArgumentParser(prog="linea", description="Global structure from motion for collinear cameras.")
-    sub = parser.add_subparsers(dest="command", required=True)
-    _reconstruct_parser(sub)
-    from .benchmark.cli import add_parser as add_benchmark
-
-    add_benchmark(sub)
-    a = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    a = _parser(argv[0] if argv else None).parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
     import pycolmap
 

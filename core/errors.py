@@ -1,4 +1,16 @@
-"""Errors that reach the user as one clear line, never as a traceback."""
+"""Errors that reach the user as one clear line, never as a traceback, and the exit codes they end in.
+
+The command line (`linea reconstruct`, `linea benchmark`) and the desktop
+app's scripted form (`linea PATH --run --exit`) share one table:
+
+    0    done
+    2    bad input or options (InputError, and any other LineaError)
+    3    the input was read but holds nothing to reconstruct (ReconstructionError)
+    4    internal error: a bug; the traceback goes to a log file
+    130  cancelled (Ctrl-C, Cancel)
+"""
+
+EXIT_OK, EXIT_INPUT, EXIT_RECONSTRUCTION, EXIT_INTERNAL, EXIT_CANCELLED = 0, 2, 3, 4, 130
 
 
 class LineaError(Exception):

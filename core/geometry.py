@@ -76,11 +76,6 @@ def normalised_points(N: np.ndarray, image: np.ndarray, xy: np.ndarray) -> np.nd
     return x / x[:, 2:3]
 
 
-def dehomogenise(x: np.ndarray) -> np.ndarray:
-    """Divide by the last coordinate and drop it."""
-    return x[..., :-1] / x[..., -1:]
-
-
 def unit_frobenius(m: np.ndarray) -> np.ndarray:
     """Scale each 3x3 block (..., 3, 3) to unit Frobenius norm (zero blocks stay zero)."""
     n = np.linalg.norm(m, axis=(-2, -1), keepdims=True)

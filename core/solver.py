@@ -20,7 +20,7 @@ from .averaging.virtual import VirtualCameras, build_virtual_cameras, choose_mat
 from .errors import Cancelled, InputError, ReconstructionError
 from .geometry import normalised_points, projection_from_pose, unit_frobenius
 from .graph.collinearity import triplet_epipoles
-from .graph.cover import CoverOptions, TripletCover, build_cover, measure_triplets, spanning_tree_union, triangles
+from .graph.cover import CoverOptions, TripletCover, measure_triplets, spanning_tree_union, triangles
 from .graph.tracks import MIN_SHARED_POINTS, Tracks, tied_groups, triplet_correspondences
 from .graph.viewgraph import ViewGraph, pair_correspondences
 from .model import Model

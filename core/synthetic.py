@@ -14,7 +14,7 @@ real KITTI trajectory, looking forward, with facade and ground points).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -340,6 +340,3 @@ def _strongest_pairs(ii, jj, common, k):
         keep |= rank < k
     return ii[keep], jj[keep]
 
-
-def with_options(o: SceneOptions, **kw) -> SceneOptions:
-    return replace(o, **kw)

@@ -200,3 +200,20 @@ def test_ctrl_c_in_the_solver_and_refinement(previous_output, stage):
     code, text, waited = interrupt_in(stage, [tracks], previous_output)
     assert_interrupted(code, text, previous_output)
     assert waited < 5, f"Ctrl-C took {waited:.1f} s in {stage}"
+
+
+def _modules_after(argv: list[str]) -> set[str]:
+    """The modules `linea ARGV` has imported by the time it exits (it must exit before running anything)."""
+    code = ("import sys\nfrom app.entry import main\ntry:\n    main(%r)\nexcept SystemExit:\n    pass\n"
+            "print(' '.join(sys.modules))" % argv)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
+    return set(p.stdout.split())
+
+
+def test_help_imports_no_solver_and_reconstruct_no_benchmark(tmp_path):
+    """Issue 17: `linea --help` answers at once (no numpy, no solver), and `linea reconstruct` does not pay for
+    the benchmark suites' imports."""
+    mods = _modules_after(["--help"])
+    assert "core.cli" in mods and not {"numpy", "core.pipeline", "PySide6"} & mods
+    mods = _modules_after(["reconstruct", str(tmp_path / "missing"), "--out", str(tmp_path / "out")])
+    assert "core.pipeline" in mods and not [m for m in mods if m.startswith("core.benchmark")]

@@ -31,3 +31,13 @@ def test_the_sample_the_main_command_opens_exists():
     sample = ROOT / quick_start_commands()[0].split()[-2]
     assert any(p.suffix == ".png" for p in sample.iterdir())
     assert (sample / "calib.txt").is_file() and (sample / "LICENSE.md").is_file()
+
+
+def test_the_exit_code_table_is_core_errors_table():
+    from core import errors
+
+    text = (ROOT / "README.md").read_text()
+    table = text.split("| exit code | meaning |", 1)[1].split("\n\n", 1)[0]
+    documented = sorted(int(m) for m in re.findall(r"^\| (\d+) \|", table, re.M))
+    defined = sorted(getattr(errors, name) for name in dir(errors) if name.startswith("EXIT_"))
+    assert documented == defined

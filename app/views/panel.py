@@ -8,7 +8,7 @@ the three side-by-side views read as one application, and emits
 from __future__ import annotations
 
 from PySide6.QtCore import Qt, Signal
-from PySide6.QtGui import QColor, QPainter, QPixmap
+from PySide6.QtGui import QColor
 from PySide6.QtWidgets import QFrame, QHBoxLayout, QLabel, QSizePolicy, QToolButton, QVBoxLayout, QWidget
 
 from .. import style
@@ -29,18 +29,6 @@ def legend_label(items: list[tuple[str, str, str]]) -> QLabel:
     lab.setTextFormat(Qt.RichText)
     lab.setWordWrap(True)
     return lab
-
-
-def swatch(color: str, size: int = 10) -> QPixmap:
-    pm = QPixmap(size, size)
-    pm.fill(Qt.transparent)
-    p = QPainter(pm)
-    p.setRenderHint(QPainter.Antialiasing)
-    p.setBrush(QColor(color))
-    p.setPen(Qt.NoPen)
-    p.drawEllipse(0, 0, size, size)
-    p.end()
-    return pm
 
 
 def compact(combo, chars: int) -> None:

@@ -140,11 +140,6 @@ def normalise_blocks(F: PairBlocks, N: np.ndarray) -> PairBlocks:
     return F.copy(unit_frobenius(np.swapaxes(Ninv[i], 1, 2) @ F.blocks @ Ninv[j]))
 
 
-def denormalise_cameras(P: np.ndarray, N: np.ndarray) -> np.ndarray:
-    """Cameras found in normalised coordinates, back in pixels: N_i^-1 P_i."""
-    return np.linalg.inv(N) @ P
-
-
 # ---------------------------------------------------------------------------
 # the paper's conditions
 

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 
-def add_parser(sub):
-    p = sub.add_parser("benchmark", help="measure Linea against its peers")
+def add_arguments(p):
     bsub = p.add_subparsers(dest="suite", required=True)
     from . import ablation, auto, averaging, kitti, photos, scale, synthetic, tracks
 

@@ -75,14 +75,6 @@ def triplet_adjacency(triplets: np.ndarray, n: int) -> tuple[np.ndarray, np.ndar
     return e[:, 0], e[:, 1]
 
 
-def triplet_components(triplets: np.ndarray, n: int) -> np.ndarray:
-    """Component label of each triplet in the triplet graph."""
-    u, v = triplet_adjacency(triplets, n)
-    m = len(triplets)
-    g = coo_matrix((np.ones(len(u)), (u, v)), shape=(m, m))
-    return connected_components(g, directed=False)[1]
-
-
 def _bfs_tree(triplets: np.ndarray, quality: np.ndarray, n: int):
     """Shallowest spanning forest: per component, BFS from a centre; parents chosen by quality.
 

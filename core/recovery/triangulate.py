@@ -19,7 +19,6 @@ def triangulate(P: np.ndarray, tracks: Tracks, registered: np.ndarray | None = N
     N (n, 3, 3), if given, maps pixels to a normalised frame per image for
     conditioning; P is in pixels either way.
     """
-    n = len(P)
     if registered is None:
         registered = np.all(np.isfinite(P), axis=(1, 2))
     m = registered[tracks.image]

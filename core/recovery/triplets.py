@@ -165,7 +165,6 @@ def recover_euclidean(Y: PairBlocks, triplets: np.ndarray, collinear: np.ndarray
     three times too long.
     """
     t = np.sort(triplets, axis=1)
-    m = len(t)
     tp = Y.triplet_pair_index(t)
     used = np.unique(tp)
     remap = -np.ones(len(Y.pairs), int)

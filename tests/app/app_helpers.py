@@ -41,7 +41,7 @@ def pixel_std(img) -> float:
 
 
 def wait_until(pred, timeout: float = 60.0) -> bool:
-    from app.main_window import wait_until as _wait
+    from app.launcher import wait_until as _wait
 
     return _wait(pred, timeout)
 
