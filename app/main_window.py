@@ -23,19 +23,18 @@ from PySide6.QtWidgets import (QApplication, QDockWidget, QFileDialog, QInputDia
 
 from core import __version__
 from core.errors import InputError
-from core.pipeline import CACHE_FILES, IMAGE_SUFFIXES, PipelineOptions
+from core.pipeline import CACHE_FILES, IMAGE_SUFFIXES, STAGE_TABLE, PipelineOptions, first_stage_to_run
 
 from . import project as projects
 from . import style
 from .dialogs.output_folder import choose_output_folder
 from .icons import qicon
 from .log_panel import LogPanel
-from .progress_panel import ProgressPanel, format_seconds
+from .progress_panel import LABELS, ProgressPanel, format_seconds
 from .scene_build import render_png
 from .screen import fit_to_screen
 from .selection import Selection
 from .settings_panel import SettingsPanel
-from .staging import LABELS, first_stage_to_run
 from .workers import PipelineThread, RunRequest, preload
 
 log = logging.getLogger("app")
@@ -619,7 +618,7 @@ class MainWindow(QMainWindow):
             except (InputError, ValueError):
                 return
             self.act_run.setToolTip("Nothing changed since the last run" if start is None else
-                                    f"Run the pipeline from {LABELS.get(_progress_name(start), start).lower()} "
+                                    f"Run the pipeline from {LABELS[_progress_name(start)].lower()} "
                                     "(earlier stages are unchanged)")
 
     # ------------------------------------------------------------------ projects
@@ -905,4 +904,5 @@ def focal_summary(report: dict) -> str:
 
 
 def _progress_name(run_stage: str) -> str:
-    return {"input": "features", "refine": "bundle_adjustment"}.get(run_stage, run_stage)
+    """The first progress stage (a row of the progress panel) of one of core's table stages."""
+    return next(s.reports[0] for s in STAGE_TABLE if s.name == run_stage)

@@ -13,8 +13,10 @@ import time
 from PySide6.QtCore import QTimer
 from PySide6.QtWidgets import QGridLayout, QLabel, QProgressBar, QWidget
 
-from .staging import LABELS, PROGRESS_STAGES
+from core.pipeline import STAGES
 
+LABELS = {"features": "Features", "matching": "Matching", "cover": "Triplet cover", "averaging": "Averaging",
+          "recovery": "Recovery", "bundle_adjustment": "Bundle adjustment"}  # one per core.pipeline.STAGES
 UPPER_BOUND_ETA = {"averaging"}  # fraction is iterations / max_iterations
 
 
@@ -55,7 +57,7 @@ class ProgressPanel(QWidget):
         grid.setHorizontalSpacing(10)
         grid.setVerticalSpacing(3)
         self.rows = {}
-        for col, s in enumerate(PROGRESS_STAGES):
+        for col, s in enumerate(STAGES):
             r = StageRow(s)
             self.rows[s] = r
             grid.addWidget(r.name, 0, col)

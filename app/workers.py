@@ -1,9 +1,9 @@
 """The pipeline runner: core's stage functions on a worker QThread, never on the GUI thread.
 
-`PipelineThread` calls the stages of `core.pipeline` one by one (so a rerun
-can start at any stage and reuse the earlier outputs of the last result),
-forwards core's `progress(stage, fraction, message)` as Qt signals, and
-checks a thread-safe cancel flag. Bundle adjustment runs in a child process
+`PipelineThread` runs `core.pipeline.run`, the same stage table as the
+command line (a rerun starts at a later stage and reuses the earlier outputs
+of the last result), turns core's progress and stage events into Qt
+signals, and holds a thread-safe cancel flag. Bundle adjustment runs in a child process
 (`subprocess_stage`) that Cancel terminates. The thread never touches a
 widget: it only emits signals, which Qt queues to the GUI thread.
 
@@ -24,13 +24,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 from PySide6.QtCore import QThread, Signal
 
 from core import pipeline
 from core.errors import Cancelled, InputError, LineaError, ReconstructionError
-
-from .staging import RUN_STAGES
+from core.progress import StageEvent
 
 log = logging.getLogger("app.run")
 
@@ -60,7 +58,7 @@ class RunRequest:
     options: pipeline.PipelineOptions
     cache: Path | None = None
     previous: pipeline.Result | None = None  # the result whose earlier stages may be reused
-    start: str = "input"  # first of staging.RUN_STAGES to compute
+    start: str = "input"  # first of core.pipeline.RUN_STAGES to compute
     ba_in_subprocess: bool = True
 
 
@@ -91,9 +89,7 @@ class PipelineThread(QThread):
         self.request = request
         self.record = RunRecord()
         self._cancel = threading.Event()
-        self._stage = None
         self._last_emit = 0.0
-        self._kind = None
         self.setObjectName("linea-pipeline")
 
     # ------------------------------------------------------------------ control (any thread)
@@ -104,22 +100,20 @@ class PipelineThread(QThread):
         return self._cancel.is_set()
 
     # ------------------------------------------------------------------ worker thread
-    def _enter(self, stage: str) -> None:
-        if stage != self._stage:
-            self._stage = stage
-            self.record.thread_ids[stage] = threading.get_ident()
-            self.record.started[stage] = time.perf_counter()
-            self.stage_started.emit(stage)
+    def _on_stage(self, event: StageEvent) -> None:
+        if event.kind == "started":
+            self.record.thread_ids[event.stage] = threading.get_ident()
+            self.record.started[event.stage] = time.perf_counter()
+            self.stage_started.emit(event.stage)
+        elif event.kind == "finished":
+            self.stage_finished.emit(event.stage, event.seconds, event.summary)
+        else:
+            self.record.reused.append(event.stage)
+            self.stage_reused.emit(event.stage, event.summary)
 
     def _progress(self, stage: str, fraction: float, message: str = "") -> None:
-        if self._kind == "images" and stage in ("features", "matching"):
-            # the front end reports one fraction: features 0-0.5, matching 0.5-1
-            fraction = fraction / 0.5 if stage == "features" else (fraction - 0.5) / 0.5
-        fraction = float(min(max(fraction, 0.0), 1.0))
-        if stage == "matching" and self._stage == "features":
-            self.stage_finished.emit("features", time.perf_counter() - self.record.started["features"], "")
-        self._enter(stage)
         now = time.perf_counter()
+        fraction = float(min(max(fraction, 0.0), 1.0))
         if now - self._last_emit >= self.PROGRESS_INTERVAL_S or fraction >= 1.0:
             self._last_emit = now
             self.progress.emit(stage, fraction, message)
@@ -128,7 +122,7 @@ class PipelineThread(QThread):
         if self._cancel.is_set():
             raise Cancelled("cancelled by the user")
 
-    def run(self) -> None:  # noqa: C901 - one linear sequence of stages
+    def run(self) -> None:
         req = self.request
         _lower_priority()
         try:
@@ -166,124 +160,11 @@ class PipelineThread(QThread):
         self.succeeded.emit(result)
 
     def _run(self, req: RunRequest) -> pipeline.Result:
-        t_start = time.perf_counter()
-        o = req.options
-        prev = req.previous
-        start = RUN_STAGES.index(req.start)
-        cancel = self._cancel.is_set
-        timings = {}
-
-        # input: features + matching (images), or a database / track file
-        if start <= 0 or prev is None:
-            self._enter("features")
-            inputs = pipeline.load_input(req.path, o, self._progress, cancel, req.cache)
-            self._kind = inputs.kind
-            timings["features"] = float(inputs.timings.get("features", 0.0))
-            timings["matching"] = float(inputs.timings.get("matching", 0.0))
-            g = inputs.graph
-            self._enter("matching")
-            cached = g.info.get("features_cached")
-            self.stage_finished.emit("features", timings["features"],
-                                     f"{g.n_images} images, {sum(len(k) for k in g.keypoints):,} keypoints"
-                                     + (" (cached)" if cached else ""))
-            tried = g.info.get("n_pairs_tried", len(g.pairs))
-            reused = g.info.get("pairs_cached", 0)
-            self.stage_finished.emit("matching", timings["matching"],
-                                     f"{len(g.pairs)} verified pairs of {tried}" + (f" ({reused} cached)" if reused else ""))
-            log.info("input: %s, %d images, %d verified pairs, %d tracks; calibration: %s", inputs.kind, g.n_images,
-                     len(g.pairs), inputs.tracks.n_tracks, inputs.calibration_source)
-        else:
-            inputs = prev.inputs
-            for s in ("features", "matching"):
-                timings[s] = float(prev.timings.get(s, 0.0))
-                self.record.reused.append(s)
-                self.stage_reused.emit(s, "unchanged since the last run")
-        self._check()
-
-        # cover
-        if start <= 1:
-            self._enter("cover")
-            t = time.perf_counter()
-            method, decision, cover = pipeline.make_cover(inputs.graph, o, self._progress)
-            timings["cover"] = time.perf_counter() - t
-            s = cover.summary()
-            self.stage_finished.emit("cover", timings["cover"],
-                                     f"{method}: {s['total']} triplets, {s['collinear']} collinear, of {s['considered']}")
-            log.info("cover: method %s (%s); %d triplets kept (%d collinear) of %d considered", method,
-                     decision.get("reason", ""), s["total"], s["collinear"], s["considered"])
-        else:
-            method, decision, cover = prev.method, prev.decision, prev.cover
-            timings["cover"] = float(prev.timings.get("cover", 0.0))
-            self.record.reused.append("cover")
-            self.stage_reused.emit("cover", "unchanged since the last run")
-        self._check()
-
-        # averaging
-        if start <= 2:
-            self._enter("averaging")
-            t = time.perf_counter()
-            averaged = pipeline.run_averaging(inputs, cover, o, self._progress, cancel)
-            self._check()  # ADMM stops early on cancel and returns; do not use that result
-            timings["averaging"] = time.perf_counter() - t
-            r = averaged.result
-            nv = 0 if averaged.virtual is None else averaged.virtual.n
-            self.stage_finished.emit("averaging", timings["averaging"],
-                                     f"{averaged.method}, {r.iterations} iterations"
-                                     + (", converged" if r.converged else ", not converged")
-                                     + (f", {nv} virtual cameras" if nv else ""))
-            log.info("averaging: %s, %d iterations (%s), %d virtual cameras", averaged.method, r.iterations,
-                     "converged" if r.converged else "not converged", nv)
-        else:
-            averaged = prev.averaged
-            timings["averaging"] = float(prev.timings.get("averaging", 0.0))
-            self.record.reused.append("averaging")
-            self.stage_reused.emit("averaging", "unchanged since the last run")
-        self._check()
-
-        # recovery
-        if start <= 3:
-            self._enter("recovery")
-            t = time.perf_counter()
-            before = pipeline.run_recovery(inputs, averaged, o, self._progress, cancel)
-            timings["recovery"] = time.perf_counter() - t
-            n_reg = sum(m.n_registered for m in before)
-            self.stage_finished.emit("recovery", timings["recovery"],
-                                     f"{len(before)} model{'s' * (len(before) != 1)}, {n_reg} of {inputs.graph.n_images} cameras")
-            log.info("recovery: %d model(s), %d of %d cameras, reprojection error %.3f px", len(before), n_reg,
-                     inputs.graph.n_images, _mean_error(before))
-        else:
-            before = prev.models_before_ba
-            timings["recovery"] = float(prev.timings.get("recovery", 0.0))
-            self.record.reused.append("recovery")
-            self.stage_reused.emit("recovery", "unchanged since the last run")
-        self._check()
-
-        # refinement: BA (and, uncalibrated, projective BA + metric upgrade)
-        self._enter("bundle_adjustment")
-        t = time.perf_counter()
-        needs_work = o.bundle_adjustment or any(not m.metric for m in before)
-        if not needs_work:
-            models, notes = list(before), []
-        elif req.ba_in_subprocess:
-            from .subprocess_stage import refine_in_subprocess
-
-            models, notes = refine_in_subprocess(before, o, self._progress, cancel, inputs)
-        else:
-            models, notes = pipeline.refine(before, o, self._progress, cancel, inputs)
-        timings["bundle_adjustment"] = time.perf_counter() - t
-        self._check()
-        err0, err = _mean_error(before), _mean_error(models)
-        self.stage_finished.emit("bundle_adjustment", timings["bundle_adjustment"],
-                                 f"{err0:.2f} → {err:.2f} px" if o.bundle_adjustment else "off")
-        if o.bundle_adjustment:
-            log.info("bundle adjustment: reprojection error %.3f px -> %.3f px", err0, err)
-        if len(models) > 1:
-            note = f"the viewing graph falls apart: {len(models)} separate models"
-            log.warning("%s", note)
-            notes = list(notes) + [note]
-        timings["total"] = time.perf_counter() - t_start if start == 0 else sum(
-            timings.get(k, 0.0) for k in ("features", "matching", "cover", "averaging", "recovery", "bundle_adjustment"))
-        return pipeline.Result(inputs, method, decision, cover, averaged, before, models, timings, o, list(notes))
+        refine_with = None
+        if req.ba_in_subprocess:
+            from .subprocess_stage import refine_in_subprocess as refine_with
+        return pipeline.run(req.path, req.options, self._progress, self._cancel.is_set, req.cache,
+                            previous=req.previous, start=req.start, on_stage=self._on_stage, refine_with=refine_with)
 
 
 def _lower_priority(step: int = 5) -> None:
@@ -302,9 +183,3 @@ def _lower_priority(step: int = 5) -> None:
         os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + step))
     except (AttributeError, OSError) as e:
         log.debug("could not lower the worker's priority: %s", e)
-
-
-def _mean_error(models) -> float:
-    e = [m.reprojection_errors() for m in models]
-    e = np.concatenate(e) if e else np.zeros(0)
-    return float(e.mean()) if len(e) else float("nan")

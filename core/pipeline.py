@@ -22,6 +22,7 @@ from .averaging.admm import AveragingOptions, AveragingResult
 from .averaging.nview import PairBlocks
 from .averaging.virtual import VirtualCameras
 from .errors import Cancelled, InputError, ReconstructionError
+from .progress import Progress, StageEvent, for_stage
 from .frontend.features import FeatureOptions
 from .frontend.matching import MatchOptions
 from .frontend.run import FrontendOptions
@@ -34,7 +35,6 @@ from .solver import (Averaged, SolverOptions, add_virtual_cameras, average_tenso
 
 log = logging.getLogger(__name__)
 
-Progress = Callable[[str, float, str], None]
 STAGES = ("features", "matching", "cover", "averaging", "recovery", "bundle_adjustment")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 
@@ -176,12 +176,6 @@ def _focal_info(m: Model) -> dict:
     return out
 
 
-def _stage_progress(progress: Progress | None, stage: str):
-    if progress is None:
-        return None
-    return lambda fraction, message="": progress(stage, float(fraction), message)
-
-
 def _check(cancel):
     if cancel is not None and cancel():
         raise Cancelled("cancelled")
@@ -257,13 +251,7 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
         images = list_images(path)
         K, source, prior = resolve_intrinsics(options, images.names, images.paths, images.sizes)
         _check(cancel)
-        fe = replace(options.frontend)
-        cb = None
-        if progress is not None:
-            def cb(fraction, message=""):
-                stage = "matching" if "match" in message.lower() or "pair" in message.lower() else "features"
-                progress(stage, fraction, message)
-        graph = extract_and_match(images, K, fe, progress=cb, cancel=cancel, cache=cache)
+        graph = extract_and_match(images, K, options.frontend, progress=progress, cancel=cancel, cache=cache)
         timings = dict(graph.info.get("timings_s", {}))
         images_dir = path
     elif kind == "database":
@@ -275,7 +263,7 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
             names, sizes = _database_images(path)
             K, source, prior = resolve_intrinsics(options, names, None, sizes)
         graph = read_database(path, K=K, calibrated=False if options.uncalibrated else None,
-                              threads=options.frontend.threads, progress=_stage_progress(progress, "matching"),
+                              threads=options.frontend.threads, progress=for_stage(progress, "matching"),
                               cancel=cancel)
         if graph.calibrated and K is None:
             source, prior = "COLMAP database cameras (prior focal lengths)", True
@@ -345,7 +333,7 @@ def make_cover(graph: ViewGraph, options: PipelineOptions, progress=None) -> tup
     if method == "auto":
         method, decision = choose_method(graph, options.solver.cover, options.seed)
     calibrated_path(graph, method)  # fails early when gesfm has no calibration
-    cover = build_cover(graph, method, options.solver.cover, progress=_stage_progress(progress, "cover"))
+    cover = build_cover(graph, method, options.solver.cover, progress=for_stage(progress, "cover"))
     cover.decision = decision
     if not cover.kept.any():
         raise ReconstructionError(f"the {method} triplet cover is empty: no usable triplet of images"
@@ -360,13 +348,13 @@ def run_averaging(inputs: Inputs, cover: TripletCover, options: PipelineOptions,
         calibrated = calibrated_path(graph, "vc")
         if builds_virtual_cameras(options.solver, calibrated):
             virtual = add_virtual_cameras(graph, inputs.tracks, cover, calibrated, options.solver)
-    return average_tensors(graph, cover, virtual, options.solver, progress=_stage_progress(progress, "averaging"),
+    return average_tensors(graph, cover, virtual, options.solver, progress=for_stage(progress, "averaging"),
                            cancel=cancel)
 
 
 def run_recovery(inputs: Inputs, averaged: Averaged, options: PipelineOptions, progress=None, cancel=None) -> list[Model]:
     models = recover_models(inputs.graph, inputs.tracks, averaged, options.solver,
-                            progress=_stage_progress(progress, "recovery"), cancel=cancel)
+                            progress=for_stage(progress, "recovery"), cancel=cancel)
     if not models:
         raise ReconstructionError("no group of 3 or more cameras could be stitched together")
     for k, m in enumerate(models):  # what refinement needs to know: the calibration, and which part it is
@@ -558,35 +546,190 @@ def focal_warning(m: Model) -> str | None:
 
 
 # ---------------------------------------------------------------------------
-# the whole run
+# the whole run: one table of stages, which the command line, the GUI and the benchmarks all run
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One step of a run: what it reads, what it makes, and what of the input and options its output depends on."""
+
+    name: str
+    reports: tuple[str, ...]  # the progress stages (of STAGES) it reports and is timed under
+    makes: tuple[str, ...]  # the Result fields it fills
+    depends_on: Callable[[Path, PipelineOptions], object]  # beyond what the stages before it made
+    run: Callable[["_Run", dict], dict]  # (the run, what is made so far) -> what it makes
+    summary: Callable[[dict], dict]  # progress stage -> one line on what it made
+
+
+@dataclass
+class _Run:
+    path: Path
+    options: PipelineOptions
+    progress: Progress | None
+    cancel: Callable[[], bool] | None
+    cache: str | Path | None
+    refine_with: Callable
+
+
+def _input_key(path: Path, o: PipelineOptions):
+    return (str(Path(path).resolve()), o.calibration, o.focal, o.uncalibrated, replace(o.frontend, threads=1))
+
+
+def _input_summary(made: dict) -> dict:
+    i = made["inputs"]
+    g = i.graph
+    tried, reused = g.info.get("n_pairs_tried", len(g.pairs)), g.info.get("pairs_cached", 0)
+    return {"features": f"{g.n_images} images, {sum(len(k) for k in g.keypoints):,} keypoints"
+                        + (" (cached)" if g.info.get("features_cached") else ""),
+            "matching": f"{len(g.pairs)} verified pairs of {tried}" + (f" ({reused} cached)" if reused else "")
+                        + f", {i.tracks.n_tracks:,} tracks; calibration: {i.calibration_source}"}
+
+
+def _cover(r: _Run, made: dict) -> dict:
+    method, decision, cover = make_cover(made["inputs"].graph, r.options, r.progress)
+    return {"method": method, "decision": decision, "cover": cover}
+
+
+def _cover_summary(made: dict) -> dict:
+    s = made["cover"].summary()
+    return {"cover": f"method {made['method']} ({made['decision'].get('reason', '')}): {s['total']} triplets kept "
+                     f"({s['collinear']} collinear) of {s['considered']} considered"}
+
+
+def _averaging_summary(made: dict) -> dict:
+    a = made["averaged"]
+    nv = 0 if a.virtual is None else a.virtual.n
+    return {"averaging": f"{a.method}, {a.result.iterations} iterations"
+                         + (", converged" if a.result.converged else ", not converged")
+                         + (f", {nv} virtual cameras" if nv else "")}
+
+
+def _recovery_summary(made: dict) -> dict:
+    ms, n = made["models_before_ba"], made["inputs"].graph.n_images
+    return {"recovery": f"{len(ms)} model{'s' * (len(ms) != 1)}, {sum(m.n_registered for m in ms)} of {n} cameras, "
+                        f"{_mean_error(ms):.3f} px"}
+
+
+def _refine(r: _Run, made: dict) -> dict:
+    before = made["models_before_ba"]
+    if r.options.bundle_adjustment or any(not m.metric for m in before):
+        models, notes = r.refine_with(before, r.options, r.progress, r.cancel, made["inputs"])
+    else:
+        models, notes = list(before), []
+    if len(models) > 1:
+        notes = list(notes) + [f"the viewing graph falls apart: {len(models)} separate models"]
+        log.warning("%s", notes[-1])
+    return {"models": models, "notes": list(notes)}
+
+
+def _refine_summary(made: dict) -> dict:
+    if not made["options"].bundle_adjustment:
+        return {"bundle_adjustment": "off"}
+    return {"bundle_adjustment": f"{_mean_error(made['models_before_ba']):.3f} → {_mean_error(made['models']):.3f} px"}
+
+
+STAGE_TABLE = (
+    Stage("input", ("features", "matching"), ("inputs",), _input_key,
+          lambda r, made: {"inputs": load_input(r.path, r.options, r.progress, r.cancel, r.cache)}, _input_summary),
+    Stage("cover", ("cover",), ("method", "decision", "cover"), lambda p, o: (o.method, o.solver.cover),
+          _cover, _cover_summary),
+    Stage("averaging", ("averaging",), ("averaged",), lambda p, o: (o.solver, o.seed),
+          lambda r, made: {"averaged": run_averaging(made["inputs"], made["cover"], r.options, r.progress, r.cancel)},
+          _averaging_summary),
+    Stage("recovery", ("recovery",), ("models_before_ba",), lambda p, o: (),  # reads o.solver: averaging's part
+          lambda r, made: {"models_before_ba": run_recovery(made["inputs"], made["averaged"], r.options, r.progress,
+                                                            r.cancel)},
+          _recovery_summary),
+    Stage("refine", ("bundle_adjustment",), ("models", "notes"),
+          lambda p, o: (o.bundle_adjustment, o.refine_focal, o.resection), _refine, _refine_summary),
+)
+RUN_STAGES = tuple(s.name for s in STAGE_TABLE)
+
+
+def first_stage_to_run(previous: Result | None, previous_path, path, options: PipelineOptions) -> str | None:
+    """The first stage whose output `previous` (a result on `previous_path`) cannot provide; None if it provides all."""
+    if previous is None or previous_path is None:
+        return RUN_STAGES[0]
+    for stage in STAGE_TABLE:
+        if stage.depends_on(previous_path, previous.options) != stage.depends_on(path, options):
+            return stage.name
+    return None
 
 
 def run(path: str | Path, options: PipelineOptions = PipelineOptions(), progress: Progress | None = None,
-        cancel=None, cache: str | Path | None = None) -> Result:
-    """Reconstruct `path` (image folder, COLMAP database or track file)."""
+        cancel=None, cache: str | Path | None = None, previous: Result | None = None, start: str | None = None,
+        on_stage: Callable[[StageEvent], None] | None = None, refine_with: Callable | None = None,
+        inputs: Inputs | None = None, stop_after: str | None = None) -> Result:
+    """Reconstruct `path` (image folder, COLMAP database or track file): every stage of STAGE_TABLE in turn.
+
+    With `previous` and `start`, the stages before `start` are taken from `previous` (a result on the same
+    input; see `first_stage_to_run`); with `inputs` (a scene the benchmarks built), the input stage is.
+    `stop_after` ends the run after that stage (the result's models are then the last ones made).
+    `on_stage` hears each progress stage start, finish (with its time and summary) or be reused.
+    `refine_with` replaces `refine`, with its arguments (the GUI runs BA in a child process that Cancel stops).
+    """
     t_start = time.perf_counter()
-    inputs = load_input(path, options, progress, cancel, cache)
-    timings = {"features": inputs.timings.get("features", 0.0), "matching": inputs.timings.get("matching", 0.0)}
-    _check(cancel)
-    t = time.perf_counter()
-    method, decision, cover = make_cover(inputs.graph, options, progress)
-    timings["cover"] = time.perf_counter() - t
-    _check(cancel)
-    t = time.perf_counter()
-    averaged = run_averaging(inputs, cover, options, progress, cancel)
-    timings["averaging"] = time.perf_counter() - t
-    _check(cancel)
-    t = time.perf_counter()
-    before = run_recovery(inputs, averaged, options, progress, cancel)
-    timings["recovery"] = time.perf_counter() - t
-    _check(cancel)
-    t = time.perf_counter()
-    models, notes = refine(before, options, progress, cancel, inputs)
-    timings["bundle_adjustment"] = time.perf_counter() - t
-    timings["total"] = time.perf_counter() - t_start
-    if len(models) > 1:
-        notes.append(f"the viewing graph falls apart: {len(models)} separate models")
-    return Result(inputs, method, decision, cover, averaged, before, models, timings, options, notes)
+    r = _Run(Path(path), options, None, cancel, cache, refine_with or refine)
+    first = RUN_STAGES.index(start) if previous is not None and start is not None else 0
+    last = RUN_STAGES.index(stop_after) if stop_after is not None else len(STAGE_TABLE) - 1
+    made: dict = {"options": options, "notes": []}
+    timings: dict = {}
+    emit = on_stage or (lambda event: None)
+    for k, stage in enumerate(STAGE_TABLE[:last + 1]):
+        if k < first or (k == 0 and inputs is not None):
+            given = {"inputs": inputs} if k >= first else {name: getattr(previous, name) for name in stage.makes}
+            made.update(given)
+            for s in stage.reports:
+                timings[s] = float((previous.timings if k < first else inputs.timings).get(s, 0.0))
+                emit(StageEvent(s, "reused", summary="unchanged since the last run" if k < first else "given"))
+            continue
+        _check(cancel)
+        clock = _StageClock(stage.reports, progress, emit)
+        r.progress = clock.progress
+        made.update(stage.run(r, made))
+        _check(cancel)  # a stage that stops early on cancel returns: do not use what it made
+        summary = stage.summary(made)
+        timings.update(clock.finish(summary))
+        for s, line in summary.items():
+            log.info("%s: %s", s.replace("_", " "), line)
+    timings["total"] = time.perf_counter() - t_start if first == 0 else sum(timings[s] for s in STAGES)
+    made.setdefault("models", made["models_before_ba"])
+    return Result(made["inputs"], made["method"], made["decision"], made["cover"], made["averaged"],
+                  made["models_before_ba"], made["models"], timings, options, made["notes"])
+
+
+class _StageClock:
+    """Times a table stage's progress stages by the wall clock, from its progress: a stage runs from its first
+    report (the first one from the start) until the next one begins."""
+
+    def __init__(self, reports: tuple[str, ...], progress: Progress | None, emit):
+        self.reports, self.outer, self.emit = reports, progress, emit
+        self.times: dict = {}
+        self.current, self.t0 = None, 0.0
+        self._enter(reports[0])
+
+    def _enter(self, stage: str) -> None:
+        now = time.perf_counter()
+        if self.current is not None:
+            self.times[self.current] = now - self.t0
+            self.emit(StageEvent(self.current, "finished", self.times[self.current]))
+        self.current, self.t0 = stage, now
+        self.emit(StageEvent(stage, "started"))
+
+    def progress(self, stage: str, fraction: float, message: str = "") -> None:
+        if stage != self.current and stage in self.reports[self.reports.index(self.current) + 1:]:
+            self._enter(stage)
+        if self.outer is not None:
+            self.outer(stage, fraction, message)
+
+    def finish(self, summary: dict) -> dict:
+        """Every reported stage's time, in seconds (0 for one that never reported), each with its summary line."""
+        self.times[self.current] = time.perf_counter() - self.t0
+        for s in self.reports:
+            self.times.setdefault(s, 0.0)
+        for s in self.reports:
+            self.emit(StageEvent(s, "finished", self.times[s], summary.get(s, "")))
+        return self.times
 
 
 CACHE_FILES = ("database.db", "database.db.linea.json", "database.db.colors.npz")

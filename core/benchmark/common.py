@@ -64,21 +64,17 @@ def linea_on_graph(inputs, options, truth=None, refine: bool = True) -> dict:
 
     t0 = time.perf_counter()
     try:
-        method, _, cover = pipeline.make_cover(inputs.graph, options)
-        avg = pipeline.run_averaging(inputs, cover, options)
-        before = pipeline.run_recovery(inputs, avg, options)
-        t_solve = time.perf_counter() - t0
-        after = pipeline.refine(before, options)[0] if refine else before
+        r = pipeline.run(inputs.path, options, inputs=inputs, stop_after=None if refine else "recovery")
     except Exception as e:  # the method cannot reconstruct this input: a failed row
         return {"error": f"{type(e).__name__}: {e}", "seconds": time.perf_counter() - t0, "registered_fraction": 0.0}
-    seconds = time.perf_counter() - t0
     n = inputs.graph.n_images
-    m1 = after[0]
-    m0 = before[m1.info.get("part", 0)]  # refinement may leave out a model that is no reconstruction
-    row = {"method_used": method, "seconds": seconds, "seconds_before_ba": t_solve,
-           "registered_fraction": m1.n_registered / n, "n_models": len(after),
+    m1, m0 = r.models[0], r.models_before_ba[0]  # each model with its own before BA
+    row = {"method_used": r.method, "seconds": r.timings["total"],
+           "seconds_before_ba": sum(r.timings[s] for s in ("cover", "averaging", "recovery")),
+           "registered_fraction": m1.n_registered / n, "n_models": len(r.models),
            "reprojection_px_before_ba": m0.mean_reprojection_error(),
-           "triplets": int(cover.kept.sum()), "virtual_cameras": 0 if avg.virtual is None else int(avg.virtual.n),
+           "triplets": int(r.cover.kept.sum()),
+           "virtual_cameras": 0 if r.averaged.virtual is None else int(r.averaged.virtual.n),
            "cameras_from": m0.info.get("cameras_from")}
     if truth is not None and m0.metric:
         row["position_error_before_ba"] = pose_errors(m0.R, m0.C, m0.registered, *truth).mean_position

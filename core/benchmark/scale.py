@@ -56,7 +56,7 @@ def _tree_rss_mb(root: int) -> float:
 
 
 class StageMonitor:
-    """Peak memory per stage: a sampling thread, told the current stage by the progress callback."""
+    """Peak memory per stage: a sampling thread, told the current stage by the pipeline's stage events."""
 
     def __init__(self, interval_s: float = 0.05):
         self.stage = "input"
@@ -76,9 +76,9 @@ class StageMonitor:
         self._sample()
         self.stage = stage
 
-    def progress(self, stage: str, fraction: float, message: str = "") -> None:
-        if stage != self.stage:
-            self.enter(stage)
+    def on_stage(self, event) -> None:
+        if event.kind == "started":
+            self.enter(event.stage)
 
     def _sample(self) -> None:
         mb = _tree_rss_mb(os.getpid())
@@ -142,7 +142,7 @@ def run_images(n: int, seed: int, threads: int, workdir: Path) -> dict:
     options = PipelineOptions(calibration=str(K_file), seed=seed,
                               frontend=replace(PipelineOptions().frontend, threads=threads))
     with StageMonitor() as mon:
-        result = pipeline.run(images, options, progress=mon.progress, cache=workdir / "database.db")
+        result = pipeline.run(images, options, cache=workdir / "database.db", on_stage=mon.on_stage)
     return _row("image folder", n, result.timings, mon.peak, result.models[0], scene,
                 {"render_s": render_s, "method": result.method})
 
@@ -158,22 +158,12 @@ def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1) -> dic
     graph = pipeline.screen_baselines(graph)  # as load_input does: the trajectory may stand still
     inputs = Inputs("synthetic", Path("."), graph, build_tracks(graph), "ground-truth K")
     options = PipelineOptions(seed=seed, method=method)
-    timings = {}
     with StageMonitor() as mon:
-        def timed(stage, fn, *args):
-            mon.enter(stage)
-            t = time.perf_counter()
-            out = fn(*args)
-            timings[stage] = time.perf_counter() - t
-            return out
-
-        method, _, cover = timed("cover", pipeline.make_cover, graph, options)
-        averaged = timed("averaging", pipeline.run_averaging, inputs, cover, options)
-        before = timed("recovery", pipeline.run_recovery, inputs, averaged, options)
-        models, _ = timed("bundle_adjustment", pipeline.refine, before, options)
-    extra = {"method": method, "pairs": len(graph.pairs), "no_baseline_pairs": len(graph.info["no_baseline_pairs"]),
-             "triplets": int(cover.kept.sum())}
-    return _row("tracks", n, timings, mon.peak, models[0], scene, extra)
+        r = pipeline.run(inputs.path, options, inputs=inputs, on_stage=mon.on_stage)
+    timings = {s: r.timings[s] for s in ("cover", "averaging", "recovery", "bundle_adjustment")}
+    extra = {"method": r.method, "pairs": len(graph.pairs), "no_baseline_pairs": len(graph.info["no_baseline_pairs"]),
+             "triplets": int(r.cover.kept.sum())}
+    return _row("tracks", n, timings, mon.peak, r.models[0], scene, extra)
 
 
 def growth(rows: list[dict]) -> dict[str, float]:

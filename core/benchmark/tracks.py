@@ -36,20 +36,18 @@ def run_file(path: Path, method: str, repeats: int) -> dict:
     for _ in range(repeats):
         t0 = time.perf_counter()
         try:
-            inputs = load_input(path, options)
-            m, _, cover = pipeline.make_cover(inputs.graph, options)
-            avg = pipeline.run_averaging(inputs, cover, options)
-            before = pipeline.run_recovery(inputs, avg, options)
-            after, _ = pipeline.refine(before, options)
+            r = pipeline.run(path, options)
         except Exception as e:
             return {"error": f"{type(e).__name__}: {e}"}
         times.append(time.perf_counter() - t0)
-        n = inputs.graph.n_images
-        best = after[0]
-        row = {"images": n, "points": int(inputs.tracks.n_tracks), "registered_fraction": best.n_registered / n,
+        n = r.inputs.graph.n_images
+        best = r.models[0]
+        row = {"images": n, "points": int(r.inputs.tracks.n_tracks), "registered_fraction": best.n_registered / n,
                "reprojection_px_projective": best.info.get("projective_ba", {}).get("mean_error_px", np.nan),
-               "reprojection_px": best.mean_reprojection_error(), "reprojection_px_before_ba": before[0].mean_reprojection_error(),
-               "virtual_cameras": 0 if avg.virtual is None else int(avg.virtual.n), "triplets": int(cover.kept.sum())}
+               "reprojection_px": best.mean_reprojection_error(),
+               "reprojection_px_before_ba": r.models_before_ba[0].mean_reprojection_error(),
+               "virtual_cameras": 0 if r.averaged.virtual is None else int(r.averaged.virtual.n),
+               "triplets": int(r.cover.kept.sum())}
     row["seconds"] = median(times)
     row["repeats"] = repeats
     return row

@@ -32,6 +32,7 @@ import numpy as np
 
 from ..errors import Cancelled, InputError
 from ..graph.viewgraph import ViewGraph
+from ..progress import Progress, StepProgress, for_stage
 from .features import FeatureOptions, Features, extract_features
 from .matching import MatchOptions, match_descriptors
 from .pairing import PAIRINGS, make_pairs
@@ -40,7 +41,6 @@ from .worker_init import init_worker
 
 log = logging.getLogger(__name__)
 
-Progress = Callable[[float, str], None]
 CancelFlag = Callable[[], bool]
 CACHE_VERSION = 1
 
@@ -92,8 +92,8 @@ def _check_cancel(cancel: CancelFlag | None):
         raise Cancelled("cancelled by the user")
 
 
-def parallel_map(fn, args_list: list[tuple], threads: int = 1, progress: Progress | None = None,
-                 cancel: CancelFlag | None = None, message: str = "", start: float = 0.0, span: float = 1.0,
+def parallel_map(fn, args_list: list[tuple], threads: int = 1, progress: StepProgress | None = None,
+                 cancel: CancelFlag | None = None, message: str = "",
                  on_result: Callable[[int, object], None] | None = None) -> list:
     """[fn(*args) for args in args_list], in a pool of `threads` processes when threads > 1.
 
@@ -109,7 +109,7 @@ def parallel_map(fn, args_list: list[tuple], threads: int = 1, progress: Progres
 
     def report():
         if progress is not None:
-            progress(start + span * done / max(n, 1), f"{message} {done}/{n}".strip())
+            progress(done / max(n, 1), f"{message} {done}/{n}".strip())
 
     if threads <= 1 or n <= 1:
         for k, args in enumerate(args_list):
@@ -236,7 +236,11 @@ def _new_cache(cache: Path, image_set, K, feats: list[Features]):
 def extract_and_match(image_set, K: np.ndarray | None, options: FrontendOptions = FrontendOptions(),
                       progress: Progress | None = None, cancel: CancelFlag | None = None,
                       cache: str | Path | None = None) -> ViewGraph:
-    """Verified two-view geometry of the images of `image_set` (calibrated when K (n, 3, 3) is given)."""
+    """Verified two-view geometry of the images of `image_set` (calibrated when K (n, 3, 3) is given).
+
+    `progress(stage, fraction, message)` hears of the "features" stage, then of "matching" (with
+    verification), each from 0 to 1.
+    """
     import pycolmap
 
     from ..io.colmap_db import add_legacy_columns, delete_pair, read_cached_pairs, write_pair
@@ -256,10 +260,10 @@ def extract_and_match(image_set, K: np.ndarray | None, options: FrontendOptions 
     features_cached = feats is not None
     if feats is None:
         args = [(p, options.features) for p in image_set.paths]
-        feats = parallel_map(extract_features, args, options.threads, progress, cancel, "features", 0.0, 0.5)
+        feats = parallel_map(extract_features, args, options.threads, for_stage(progress, "features"), cancel, "features")
     t_features = time.perf_counter() - t0
     if progress is not None:
-        progress(0.5, "features loaded from cache" if features_cached else "features done")
+        progress("features", 1.0, "features loaded from cache" if features_cached else "features done")
 
     t1 = time.perf_counter()
     pairs = make_pairs(n, options.pairing, options.overlap)
@@ -317,7 +321,7 @@ def extract_and_match(image_set, K: np.ndarray | None, options: FrontendOptions 
             flush()
 
     try:
-        parallel_map(match_pair, args, options.threads, progress, cancel, "matching", 0.5, 0.5, on_result)
+        parallel_map(match_pair, args, options.threads, for_stage(progress, "matching"), cancel, "matching", on_result)
     finally:
         try:
             flush()
@@ -327,7 +331,7 @@ def extract_and_match(image_set, K: np.ndarray | None, options: FrontendOptions 
                 add_legacy_columns(cache)
     t_matching = time.perf_counter() - t1
     if progress is not None:
-        progress(1.0, f"{len(pairs)} pairs matched")
+        progress("matching", 1.0, f"{len(pairs)} pairs matched")
     return _graph(image_set, K, feats, pairs, results, options, t_features, t_matching, features_cached, len(reuse))
 
 

@@ -13,9 +13,8 @@ import pytest
 
 from app import inspect_data, layout, project, scene_build
 from app.options_io import options_from_dict, options_to_dict
-from app.staging import first_stage_to_run
 from app_helpers import synthetic_result
-from core.pipeline import PipelineOptions
+from core.pipeline import PipelineOptions, first_stage_to_run
 from tests.helpers import assert_same_tree
 
 

@@ -11,10 +11,9 @@ import pytest
 from PySide6.QtGui import QImage
 
 from app import project as projects
-from app.staging import first_stage_to_run
 from app_helpers import make_window, pixel_std, wait_until
 from core.io import archive
-from core.pipeline import RESULT_TYPES
+from core.pipeline import RESULT_TYPES, first_stage_to_run
 
 pytestmark = pytest.mark.gui
 

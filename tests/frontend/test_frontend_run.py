@@ -39,7 +39,7 @@ def _epipolar(F, xi, xj):
 def test_calibrated_graph_of_real_frames(frames, tmp_path):
     s, K = frames
     seen = []
-    g = extract_and_match(s, K, FAST, progress=lambda f, m: seen.append(f), cache=tmp_path / "c.db")
+    g = extract_and_match(s, K, FAST, progress=lambda s, f, m: seen.append((s, f)), cache=tmp_path / "c.db")
     assert g.calibrated and g.n_images == 4 and g.pairs.tolist() == [[0, 1], [0, 2], [1, 2], [1, 3], [2, 3]]
     assert np.all(g.n_inliers > 100)
     for p in range(len(g.pairs)):
@@ -50,7 +50,10 @@ def test_calibrated_graph_of_real_frames(frames, tmp_path):
         assert min(np.abs(F_from_E / np.linalg.norm(F_from_E) - g.F[p]).max(),
                    np.abs(F_from_E / np.linalg.norm(F_from_E) + g.F[p]).max()) < 1e-6
         assert len(g.putative[p]) >= len(g.inliers[p])
-    assert seen == sorted(seen) and seen[-1] == 1.0
+    for stage in ("features", "matching"):  # each stage reports itself, from 0 to 1 (issue 17)
+        f = [f for s, f in seen if s == stage]
+        assert f == sorted(f) and f[-1] == 1.0
+    assert [s for s, _ in seen] == sorted((s for s, _ in seen), key=["features", "matching"].index)
     assert build_tracks(g).n_tracks > 500 and all(len(c) == len(k) for c, k in zip(g.colors, g.keypoints))
 
     # the cache is a COLMAP database that the peers (and read_database) see the same way
