@@ -692,7 +692,7 @@ def run(path: str | Path, options: PipelineOptions = PipelineOptions(), progress
         timings.update(clock.finish(summary))
         for s, line in summary.items():
             log.info("%s: %s", s.replace("_", " "), line)
-    timings["total"] = time.perf_counter() - t_start if first == 0 else sum(timings[s] for s in STAGES)
+    timings["total"] = time.perf_counter() - t_start if first == 0 else sum(timings.get(s, 0.0) for s in STAGES)
     made.setdefault("models", made["models_before_ba"])
     return Result(made["inputs"], made["method"], made["decision"], made["cover"], made["averaged"],
                   made["models_before_ba"], made["models"], timings, options, made["notes"])
