@@ -255,7 +255,7 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
         timings = dict(graph.info.get("timings_s", {}))
         images_dir = path
     elif kind == "database":
-        from .io.colmap_db import read_database
+        from .frontend.database import read_database
 
         K, prior = None, False
         source = "COLMAP database cameras"

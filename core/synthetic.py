@@ -252,7 +252,7 @@ def measure(scene: Scene, m: MeasureOptions = MeasureOptions()) -> ViewGraph:
     """
     from scipy.sparse import csr_matrix
 
-    from .frontend.run import parallel_map  # the same process pool that real images use
+    from .parallel import parallel_map  # the same process pool that real images use
 
     rng = np.random.default_rng(m.seed + 7919 * scene.options.seed)
     n = scene.n_cameras

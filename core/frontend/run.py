@@ -1,9 +1,8 @@
 """The front-end stage: image folder -> verified ViewGraph (features, pairing, matching, two-view RANSAC).
 
-Per-image and per-pair work are pure functions run by `parallel_map` in a
-process pool of `threads` workers (spawned, not forked: OpenCV and pycolmap
-keep thread pools that do not survive a fork). Progress and cancellation are
-checked between items.
+Per-image and per-pair work are pure functions run by `core.parallel.parallel_map`
+in a process pool of `threads` workers. Progress and cancellation are checked
+between items.
 
 Cache: a COLMAP database (plus a small `.linea.json` beside it and the
 keypoint colours in `.colors.npz`). When the images (name, size, mtime) and
@@ -17,31 +16,26 @@ without a matching `.linea.json` is replaced.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
-import multiprocessing
 import os
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
-from ..errors import Cancelled, InputError
+from ..errors import InputError
 from ..graph.viewgraph import ViewGraph
-from ..progress import Progress, StepProgress, for_stage
+from ..parallel import CancelFlag, parallel_map
+from ..progress import Progress, for_stage
 from .features import FeatureOptions, Features, extract_features
 from .matching import MatchOptions, match_descriptors
 from .pairing import PAIRINGS, make_pairs
 from .twoview import estimate_pair
-from .worker_init import init_worker
 
 log = logging.getLogger(__name__)
 
-CancelFlag = Callable[[], bool]
 CACHE_VERSION = 1
 
 
@@ -63,91 +57,6 @@ class FrontendOptions:
             raise ValueError(f"pairing must be one of {', '.join(PAIRINGS)}, not {self.pairing!r}")
         if self.overlap < 1 or self.threads < 1 or self.min_inliers < 8 or self.threshold_px <= 0:
             raise ValueError("need overlap >= 1, threads >= 1, min_inliers >= 8 and threshold_px > 0")
-
-
-# ---------------------------------------------------------------------------
-# process pool
-
-
-_ONE_THREAD = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
-@contextlib.contextmanager
-def _single_threaded_children():
-    """Workers inherit the environment at spawn: one BLAS/OpenMP thread each, the pool gives the parallelism."""
-    saved = {k: os.environ.get(k) for k in _ONE_THREAD}
-    os.environ.update({k: "1" for k in _ONE_THREAD})
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
-def _check_cancel(cancel: CancelFlag | None):
-    if cancel is not None and cancel():
-        raise Cancelled("cancelled by the user")
-
-
-def parallel_map(fn, args_list: list[tuple], threads: int = 1, progress: StepProgress | None = None,
-                 cancel: CancelFlag | None = None, message: str = "",
-                 on_result: Callable[[int, object], None] | None = None) -> list:
-    """[fn(*args) for args in args_list], in a pool of `threads` processes when threads > 1.
-
-    Results come back in input order. At most 2 * threads items are in
-    flight, so memory stays bounded. `cancel()` is checked between items and
-    raises Cancelled; `on_result(k, result)` sees each result as it arrives.
-    Workers are spawned, so a script that calls this with threads > 1 needs
-    the usual `if __name__ == "__main__":` guard (console entry points have it).
-    """
-    n = len(args_list)
-    out: list = [None] * n
-    done = 0
-
-    def report():
-        if progress is not None:
-            progress(done / max(n, 1), f"{message} {done}/{n}".strip())
-
-    if threads <= 1 or n <= 1:
-        for k, args in enumerate(args_list):
-            _check_cancel(cancel)
-            out[k] = fn(*args)
-            if on_result is not None:
-                on_result(k, out[k])
-            done += 1
-            report()
-        return out
-    ctx = multiprocessing.get_context("spawn")
-    with _single_threaded_children(), ProcessPoolExecutor(max_workers=threads, mp_context=ctx, initializer=init_worker) as ex:
-        pending = {}
-        items = iter(enumerate(args_list))
-        try:
-            while True:
-                while len(pending) < 2 * threads:
-                    nxt = next(items, None)
-                    if nxt is None:
-                        break
-                    pending[ex.submit(fn, *nxt[1])] = nxt[0]
-                if not pending:
-                    break
-                finished, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                _check_cancel(cancel)
-                for fut in finished:
-                    k = pending.pop(fut)
-                    out[k] = fut.result()
-                    if on_result is not None:
-                        on_result(k, out[k])
-                    done += 1
-                    report()
-        except BaseException:
-            for fut in pending:
-                fut.cancel()
-            ex.shutdown(wait=False, cancel_futures=True)
-            raise
-    return out
 
 
 # ---------------------------------------------------------------------------

@@ -13,9 +13,9 @@ Conventions crossed here, in one place:
   x_i^T F x_j = 0 for (i, j); so F_colmap = T^-T F^T T^-1 with T the shift,
   and E_colmap = E^T.
 
-Reading a database, a pair is calibrated when every camera carries a trusted
-focal length (`prior_focal_length`, which COLMAP sets for EXIF or user
-intrinsics and clears for its 1.2*max(w,h) guess), or when the caller passes K.
+Reading a database gives its contents (`DatabaseContents`); which pairs
+are calibrated, and which need their two-view geometry estimated again, is
+the front end's decision (`core.frontend.database`).
 """
 
 from __future__ import annotations
@@ -289,7 +289,7 @@ def _mat3(b) -> np.ndarray | None:
     return m.copy() if np.all(np.isfinite(m)) and np.any(m != 0) else None
 
 
-def _unit(m: np.ndarray | None) -> np.ndarray | None:
+def unit_matrix(m: np.ndarray | None) -> np.ndarray | None:
     """m scaled to unit Frobenius norm; None when it is None, zero, or overflows (finite but huge entries)."""
     if m is None:
         return None
@@ -347,20 +347,33 @@ def _undistort(cam: _Camera, cid: int, K: np.ndarray, x_colmap: np.ndarray, path
     return u * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
 
 
-def read_database(path: str | Path, K: np.ndarray | None = None, calibrated: bool | None = None,
-                  min_inliers: int = 15, threshold_px: float = 1.0, images_dir: str | Path | None = None,
-                  threads: int = 1, min_images: int = 3, progress=None, cancel=None) -> ViewGraph:
-    """The ViewGraph of a COLMAP database holding keypoints and matches.
+@dataclass
+class DatabaseContents:
+    """What a COLMAP database holds, in Linea's conventions: images in natural order, pinhole keypoints
+    (undistorted where the camera has a lens model) in Linea pixels, pairs oriented i < j."""
 
-    Images are ordered by natural sort of their names. When the database has
-    two-view geometries, their inliers (and F, E) are used; when it has
-    none, the raw matches are verified here with `estimate_pair`.
-    `K` (n, 3, 3), in that image order, overrides the database intrinsics
-    (and forces a re-estimate of E on the stored inliers). `calibrated`
-    overrides the prior_focal_length rule. Distorted cameras: keypoints are
-    undistorted and F re-fitted. With `images_dir`, keypoint colours are
-    sampled from the images.
-    """
+    path: Path
+    image_ids: np.ndarray  # (n,) COLMAP image ids
+    names: list[str]
+    sizes: np.ndarray  # (n, 2)
+    K: np.ndarray  # (n, 3, 3) the cameras' pinhole intrinsics
+    prior_focal: np.ndarray  # (n,) bool: the camera's focal length is trusted (EXIF or the user's)
+    distorted: np.ndarray  # (n,) bool: keypoints were undistorted
+    keypoints: list[np.ndarray]
+    matches: dict  # (i, j) -> (m, 2) raw matches
+    geometries: dict  # (i, j) -> (inliers, F_colmap, E_colmap, config): usable two-view geometries
+
+    def pair_geometry(self, a: int, b: int, Fc, Ec, config, use_E: bool):
+        """(F, E) of a stored two-view geometry in Linea's convention; F is None where it must be re-fitted
+        (keypoints undistorted), E None unless `use_E` and the pair was calibrated."""
+        F = F_from_colmap(Fc) if (Fc is not None and not (self.distorted[a] or self.distorted[b])) else None
+        E = Ec.T.copy() if (Ec is not None and use_E and config == _CALIBRATED) else None
+        return F, E
+
+
+def read_database(path: str | Path, min_images: int = 3) -> DatabaseContents:
+    """The contents of a COLMAP database holding keypoints and matches; no geometry is computed here
+    (`core.frontend.database` turns the contents into a viewing graph)."""
     path = Path(path)
     con = _connect(path)
     try:
@@ -373,8 +386,6 @@ def read_database(path: str | Path, K: np.ndarray | None = None, calibrated: boo
     n = len(ids)
     if not matches and not tvgs:
         raise InputError(f"{path}: the database holds keypoints but no matches; run matching first")
-
-    # intrinsics and pinhole keypoints
     sizes = np.array([[cams[c].width, cams[c].height] for c in cam_of], dtype=float)
     K_db, distorted = np.zeros((n, 3, 3)), np.zeros(n, bool)
     for k, c in enumerate(cam_of):
@@ -388,67 +399,8 @@ def read_database(path: str | Path, K: np.ndarray | None = None, calibrated: boo
     if distorted.any():
         log.warning("%s: %d image(s) have lens distortion; keypoints are undistorted and F is re-fitted",
                     path, int(distorted.sum()))
-    if K is not None:
-        K = np.asarray(K, float).reshape(n, 3, 3)
-        calibrated = True if calibrated is None else calibrated
-    else:
-        if calibrated is None:
-            calibrated = all(cams[c].prior_focal for c in cam_of)
-        K = K_db
-    use_db_E = calibrated and K is K_db  # E from the database only with the database's own intrinsics
-
-    pairs, inliers, Fs, Es, putative, todo = [], [], [], [], [], []
-    # two-view geometries when the database has any; else every raw match set is verified here
-    candidates = tvgs or {k: (v, None, None, None) for k, v in matches.items()}
-    for (a, b), (m, Fc, Ec, config) in sorted(candidates.items()):
-        if len(m) < min_inliers:
-            continue
-        # COLMAP's F lives in distorted pixels: re-fit it where keypoints were undistorted
-        F = F_from_colmap(Fc) if (Fc is not None and not (distorted[a] or distorted[b])) else None
-        E = Ec.T.copy() if (Ec is not None and use_db_E and config == _CALIBRATED) else None
-        if calibrated and E is not None:
-            F = np.linalg.inv(K[a]).T @ E @ np.linalg.inv(K[b])
-        F, E = _unit(F), _unit(E)  # None too where a damaged blob overflows
-        if F is None or (calibrated and E is None):
-            todo.append((a, b, m))
-            continue
-        pairs.append((a, b))
-        inliers.append(m)
-        Fs.append(F)
-        Es.append(E)
-        putative.append(matches.get((a, b), m))
-    if todo:
-        log.info("%s: estimating the two-view geometry of %d pair(s)", path, len(todo))
-        results = _verify(todo, keypoints, K if calibrated else None, threshold_px, threads, progress, cancel)
-        for (a, b, m), res in zip(todo, results):
-            if res is None:
-                continue
-            F, E, mask = res
-            if mask.sum() < min_inliers:
-                continue
-            pairs.append((a, b))
-            inliers.append(m[mask])
-            Fs.append(F)
-            Es.append(E)
-            putative.append(matches.get((a, b), m))
-    order = np.lexsort(np.array(pairs, dtype=int).reshape(-1, 2).T[::-1]) if pairs else np.zeros(0, int)
-    pick = lambda seq: [seq[k] for k in order]  # noqa: E731
-    colors = _colors(images_dir, names, keypoints) if images_dir is not None else None
-    return ViewGraph(
-        names=names,
-        sizes=sizes,
-        keypoints=keypoints,
-        pairs=np.array(pick(pairs), dtype=int).reshape(-1, 2),
-        inliers=pick(inliers),
-        F=np.array(pick(Fs)).reshape(-1, 3, 3),
-        K=K if calibrated else None,
-        E=np.array(pick(Es)).reshape(-1, 3, 3) if calibrated else None,
-        putative=pick(putative),
-        colors=colors,
-        info={"source": "colmap_db", "path": str(path), "verified_by": "database" if not todo else
-              ("linea" if not tvgs else "database+linea"), "image_ids": ids.tolist(), "n_pairs_tried": len(candidates)},
-    )
-
+    prior = np.array([bool(cams[c].prior_focal) for c in cam_of])
+    return DatabaseContents(path, ids, names, sizes, K_db, prior, distorted, keypoints, matches, tvgs)
 
 
 def _read_tables(con, path: Path, min_images: int):
@@ -530,31 +482,6 @@ def _read_tvgs(con, index, kp, path) -> dict:
     return out
 
 
-def _verify(todo, keypoints, K, threshold_px, threads, progress, cancel):
-    """estimate_pair over the given pairs, in a process pool when threads > 1."""
-    from ..frontend.run import parallel_map
-    from ..frontend.twoview import estimate_pair
-
-    args = [(keypoints[a][m[:, 0]], keypoints[b][m[:, 1]], None if K is None else K[a], None if K is None else K[b],
-             threshold_px, 0.9999, a * 7919 + b) for a, b, m in todo]
-    return parallel_map(estimate_pair, args, threads, progress=progress, cancel=cancel, message="verifying pairs")
-
-
-def _colors(images_dir, names, keypoints):
-    from .images import read_image, sample_colors
-
-    folder = Path(images_dir)
-    out = []
-    for name, kp in zip(names, keypoints):
-        p = folder / name
-        if not p.is_file():
-            log.warning("%s: image %s not found; points stay uncoloured", folder, name)
-            return None
-        _, rgb = read_image(p)
-        out.append(sample_colors(rgb, kp))
-    return out
-
-
 # ---------------------------------------------------------------------------
 # Linea's own feature cache: images 1..n in ImageSet order
 
@@ -594,8 +521,8 @@ def read_cached_pairs(path: str | Path, n_keypoints: list[int]) -> tuple[dict, d
         con.close()
     geo = {}
     for key, (m, Fc, Ec, config) in tvgs.items():
-        F = None if Fc is None else _unit(F_from_colmap(Fc))
+        F = None if Fc is None else unit_matrix(F_from_colmap(Fc))
         if F is None:
             continue
-        geo[key] = (m, F, None if Ec is None or config != _CALIBRATED else _unit(Ec.T))
+        geo[key] = (m, F, None if Ec is None or config != _CALIBRATED else unit_matrix(Ec.T))
     return matches, geo

@@ -13,7 +13,7 @@ from core.frontend.matching import MatchOptions
 from core.frontend.run import FrontendOptions, extract_and_match
 from core.graph.tracks import build_tracks
 from core.io.calibration import read_calibration
-from core.io.colmap_db import read_database
+from core.frontend.database import read_database
 from core.io.images import list_images
 from frontend_data import data_path
 

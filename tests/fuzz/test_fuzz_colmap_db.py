@@ -28,7 +28,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from core.errors import InputError
-from core.io.colmap_db import MAX_IMAGE_ID, read_database, write_database
+from core.frontend.database import read_database
+from core.io.colmap_db import MAX_IMAGE_ID, write_database
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 from fuzz_support import call_reader, folder_state, fuzz_settings, scratch
 

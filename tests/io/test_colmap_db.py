@@ -10,7 +10,8 @@ import pycolmap
 import pytest
 
 from core.errors import InputError
-from core.io.colmap_db import read_database, write_database
+from core.frontend.database import read_database
+from core.io.colmap_db import write_database
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 
 

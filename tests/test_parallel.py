@@ -3,7 +3,7 @@
 import pytest
 
 from core.errors import Cancelled
-from core.frontend.run import parallel_map
+from core.parallel import parallel_map
 
 
 def test_pool_keeps_order_and_reports_progress():
