@@ -14,11 +14,11 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from core import pipeline
-from core.averaging.nview import PairBlocks
+from core.nview import PairBlocks
 from core.averaging.virtual import choose_matches
 from core.geometry import homogeneous, skew
 from core.graph.collinearity import triplet_epipoles
-from core.graph.tracks import triplet_correspondences
+from core.tracks import triplet_correspondences
 
 
 # ---------------------------------------------------------------------------

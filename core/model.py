@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .graph.tracks import Tracks
+from .tracks import Tracks
 
 
 @dataclass

@@ -19,7 +19,7 @@ import numpy as np
 
 from . import __version__
 from .averaging.admm import AveragingOptions, AveragingResult
-from .averaging.nview import PairBlocks
+from .nview import PairBlocks
 from .averaging.virtual import VirtualCameras
 from .errors import Cancelled, InputError, ReconstructionError
 from .progress import Progress, StageEvent, for_stage
@@ -27,8 +27,8 @@ from .frontend.features import FeatureOptions
 from .frontend.matching import MatchOptions
 from .frontend.run import FrontendOptions
 from .graph.cover import CoverOptions, TripletCover, build_cover
-from .graph.tracks import Tracks, build_tracks
-from .graph.viewgraph import ViewGraph
+from .tracks import Tracks, build_tracks
+from .viewgraph import ViewGraph
 from .model import Model
 from .solver import (Averaged, SolverOptions, add_virtual_cameras, average_tensors, builds_virtual_cameras,
                      calibrated_path, choose_method, recover_models)

@@ -15,16 +15,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .averaging.admm import AveragingOptions, AveragingResult, average
-from .averaging.nview import PairBlocks, hartley_normalisers, normalise_blocks
+from .nview import PairBlocks, hartley_normalisers, normalise_blocks
 from .averaging.virtual import VirtualCameras, build_virtual_cameras, choose_matches
 from .errors import Cancelled, InputError, ReconstructionError
 from .geometry import normalised_points, projection_from_pose, unit_frobenius
 from .graph.collinearity import triplet_epipoles
 from .graph.cover import CoverOptions, TripletCover, measure_triplets, spanning_tree_union, triangles
-from .graph.tracks import MIN_SHARED_POINTS, Tracks, tied_groups, triplet_correspondences
-from .graph.viewgraph import ViewGraph, pair_correspondences
+from .tracks import MIN_SHARED_POINTS, Tracks, tied_groups, triplet_correspondences
+from .viewgraph import ViewGraph, pair_correspondences
 from .model import Model
-from .recovery.euclidean import relative_poses
+from .poses import relative_poses
 from .recovery.one_line import baseline_spread_deg
 from .recovery.positions import refine_positions
 from .recovery.rotations import average_rotations

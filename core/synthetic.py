@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import fundamental_from_cameras, project_to_so3, projection_from_pose, rotation_about, skew
-from .graph.viewgraph import ViewGraph
+from .viewgraph import ViewGraph
 
 # Bundled copies of shared/data/kitti_poses (source and licence beside them).
 KITTI_POSES = Path(__file__).resolve().parents[1] / "resources" / "kitti_poses"

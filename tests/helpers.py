@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from core.graph.cover import build_cover
-from core.graph.tracks import build_tracks
+from core.tracks import build_tracks
 from core.solver import SolverOptions, add_virtual_cameras, average_tensors, calibrated_path, recover_models
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 
@@ -25,7 +25,7 @@ def solve_scene(layout: str, method: str, calibrated: bool, n: int = 10, noise: 
 
 def true_reprojection_error(scene, model) -> float:
     """Max pixel error when the true, noise-free observations are triangulated with the model's cameras."""
-    from core.graph.tracks import Tracks
+    from core.tracks import Tracks
     from core.recovery.triangulate import to_euclidean, triangulate
 
     x = scene.project()

@@ -3,7 +3,7 @@
 import numpy as np
 
 from core import pipeline
-from core.graph.tracks import build_tracks
+from core.tracks import build_tracks
 from core.pipeline import Inputs, PipelineOptions
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 

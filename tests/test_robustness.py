@@ -10,7 +10,7 @@ import pytest
 from core import pipeline
 from core.benchmark.synthetic import prepare
 from core.evaluate import pose_errors
-from core.graph.tracks import build_tracks
+from core.tracks import build_tracks
 from core.pipeline import Inputs, PipelineOptions
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from core import pipeline
-from core.graph.tracks import build_tracks
+from core.tracks import build_tracks
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 
 

@@ -28,7 +28,7 @@ import scipy.sparse as sp
 from scipy.sparse import csr_matrix
 from scipy.sparse.linalg import lsqr
 
-from .nview import PairBlocks, assemble_triplets, triplet_upper_blocks
+from ..nview import PairBlocks, assemble_triplets, triplet_upper_blocks
 from .projections import (PROJECTIONS, project_consistent_essential, project_essential_blocks, triangle_norms,
                           triplet_rotations)
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry import essential_rotations, project_to_so3, skew, vex
-from .nview import triplet_upper_blocks
+from ..nview import triplet_upper_blocks
 
 
 def _T(M: np.ndarray) -> np.ndarray:

@@ -29,9 +29,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import skew
-from ..recovery.euclidean import relative_poses, triplet_poses
-from ..recovery.projective import cameras_collinear_canonical, collinear_basis, solve_third_camera, tensor_equations
-from .nview import PairBlocks
+from ..poses import relative_poses, triplet_poses
+from ..projective import cameras_collinear_canonical, collinear_basis, solve_third_camera, tensor_equations
+from ..nview import PairBlocks
 
 
 @dataclass

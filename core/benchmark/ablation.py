@@ -25,7 +25,7 @@ import numpy as np
 
 from ..evaluate import mean_of_means
 from ..frontend.run import FrontendOptions
-from ..graph.tracks import build_tracks
+from ..tracks import build_tracks
 from ..pipeline import Inputs, PipelineOptions, load_input
 from ..solver import REFINE_STEPS
 from .common import linea_on_graph, markdown_table, median, plot_panels, write_json

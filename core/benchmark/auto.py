@@ -26,7 +26,7 @@ METHODS = ("auto", "vc", "r4")
 
 def _window_input(window: str, seed: int, calibrated: bool, threads: int):
     from .. import pipeline
-    from ..graph.tracks import build_tracks
+    from ..tracks import build_tracks
     from ..synthetic import MeasureOptions, SceneOptions, make_scene, measure
 
     seq, start, n = window.split(":")

@@ -35,7 +35,7 @@ def straightest_window(n: int, sequences=("00", "06", "07")) -> tuple[str, int]:
 
 def make_input(n: int, calibrated: bool = True, seed: int = 0, noise: float = 0.5):
     """The scene, its measured graph and tracks for n cameras (built once, timed many times)."""
-    from ..graph.tracks import build_tracks
+    from ..tracks import build_tracks
 
     seq, start = straightest_window(n)
     scene = make_scene(SceneOptions(layout="kitti", n_cameras=n, n_points=60 * n, seed=seed,

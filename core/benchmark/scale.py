@@ -101,7 +101,7 @@ def render_folder(scene, folder: Path) -> tuple[Path, Path]:
     """The scene's images (pycolmap.synthesize_images) in folder/images, and folder/K.txt."""
     import pycolmap
 
-    from ..graph.tracks import Tracks
+    from ..tracks import Tracks
     from ..io.colmap_model import to_pycolmap
     from ..model import Model
 
@@ -149,7 +149,7 @@ def run_images(n: int, seed: int, threads: int, workdir: Path) -> dict:
 
 def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1) -> dict:
     from .. import pipeline
-    from ..graph.tracks import build_tracks
+    from ..tracks import build_tracks
     from ..synthetic import MeasureOptions, measure
 
     scene = _trajectory_scene(n, 60, seed)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..graph.tracks import build_tracks
+from ..tracks import build_tracks
 from ..pipeline import Inputs, PipelineOptions
 from ..synthetic import MeasureOptions, SceneOptions, make_scene, measure
 from .averaging import straightest_window

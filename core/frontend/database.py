@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..graph.viewgraph import ViewGraph
+from ..viewgraph import ViewGraph
 from ..io.colmap_db import DatabaseContents, unit_matrix
 from ..io.colmap_db import read_database as read_contents
 from ..io.images import read_image, sample_colors

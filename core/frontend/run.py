@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..graph.viewgraph import ViewGraph
+from ..viewgraph import ViewGraph
 from ..parallel import CancelFlag, parallel_map
 from ..progress import Progress, for_stage
 from .features import FeatureOptions, Features, extract_features

@@ -14,12 +14,12 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .viewgraph import ViewGraph, pair_correspondences
+from ..viewgraph import ViewGraph, pair_correspondences
 
 
 def parallax_deg(graph: ViewGraph, max_per_pair: int = 200) -> np.ndarray:
     """Median inlier parallax of every pair of a calibrated graph, in degrees."""
-    from ..recovery.euclidean import relative_poses
+    from ..poses import relative_poses
 
     owner, xi, xj = pair_correspondences(graph, np.arange(len(graph.pairs)), max_per_pair)
     Kinv = np.linalg.inv(graph.K)

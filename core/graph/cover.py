@@ -27,10 +27,10 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
 
 from ..averaging.admm import AveragingOptions, average
-from ..averaging.nview import PairBlocks, hartley_normalisers, normalise_blocks
-from ..recovery.stitch import triplet_adjacency
+from ..nview import PairBlocks, hartley_normalisers, normalise_blocks
+from ..viewgraph import ViewGraph
 from .collinearity import angle_cos, epipole_ratio, pseudo_intrinsics, triplet_epipoles
-from .viewgraph import ViewGraph
+from .triplet_graph import triplet_adjacency
 
 METHODS = ("vc", "r4", "gpsfm", "gesfm")
 
@@ -204,7 +204,7 @@ def screen_pairs(blocks: PairBlocks, kept: np.ndarray, n: int, options: CoverOpt
     A pair over the limit is dropped only while its images keep more than
     two pairs: their tensors are all such images have.
     """
-    from ..averaging.nview import triplet_realisability
+    from ..nview import triplet_realisability
 
     kept = kept.copy()
     score = np.full(len(blocks.pairs), np.nan)

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..graph.viewgraph import ViewGraph
+from ..viewgraph import ViewGraph
 from .calibration import COLMAP_PIXEL_OFFSET
 from .images import natural_key
 

@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..graph.tracks import Tracks
-from ..graph.viewgraph import ViewGraph
+from ..tracks import Tracks
+from ..viewgraph import ViewGraph
 
 
 def _loadmat(path: str, conn) -> None:

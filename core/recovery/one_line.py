@@ -28,8 +28,8 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, shor
 
 from ..geometry import normalised_points, unit_frobenius
 from ..graph.collinearity import pseudo_intrinsics
-from ..graph.viewgraph import ViewGraph, pair_correspondences
-from .euclidean import relative_poses
+from ..viewgraph import ViewGraph, pair_correspondences
+from ..poses import relative_poses
 from .rotations import average_rotations
 from .stitch import group_median
 

@@ -47,7 +47,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..graph.tracks import Tracks
+from ..tracks import Tracks
 
 
 def world_bearings(R: np.ndarray, K: np.ndarray, tracks: Tracks) -> np.ndarray:

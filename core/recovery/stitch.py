@@ -35,6 +35,7 @@ from scipy.sparse.csgraph import connected_components, shortest_path
 from scipy.sparse.linalg import splu
 
 from ..geometry import project_to_so3
+from ..graph.triplet_graph import triplet_adjacency
 
 NO_MATCHES_PENALTY = 1.0  # triplet qualities at or above this come from tensors alone (see recovery.triplets)
 
@@ -49,30 +50,6 @@ class Stitched:
     C: np.ndarray | None  # (k, 3)
     triplets: np.ndarray  # (t,) indices of the triplets used
     depth: np.ndarray  # (t,) depth of each triplet in the tree
-
-
-def triplet_adjacency(triplets: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Edges (u, v) between triplets that share a pair (two cameras).
-
-    For a pair in k triplets, each is joined to that pair's first triplet and
-    to the next one (a star plus a chain), which keeps the graph connected in
-    the same way as all k(k-1)/2 edges but with O(k) of them.
-    """
-    t = np.sort(triplets, axis=1)
-    m = len(t)
-    keys = np.concatenate([t[:, 0] * n + t[:, 1], t[:, 0] * n + t[:, 2], t[:, 1] * n + t[:, 2]])
-    owner = np.tile(np.arange(m), 3)
-    order = np.lexsort((owner, keys))
-    k, o = keys[order], owner[order]
-    same = k[1:] == k[:-1]
-    chain_u, chain_v = o[:-1][same], o[1:][same]
-    first = np.searchsorted(k, k, side="left")
-    star = first != np.arange(len(k))
-    star_u, star_v = o[first][star], o[star]
-    u = np.concatenate([chain_u, star_u])
-    v = np.concatenate([chain_v, star_v])
-    e = np.unique(np.sort(np.stack([u, v], 1), axis=1), axis=0) if len(u) else np.zeros((0, 2), int)
-    return e[:, 0], e[:, 1]
 
 
 def _bfs_tree(triplets: np.ndarray, quality: np.ndarray, n: int):

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..graph.tracks import Tracks
+from ..tracks import Tracks
 
 
 def triangulate(P: np.ndarray, tracks: Tracks, registered: np.ndarray | None = None,

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..averaging.nview import PairBlocks
+from ..nview import PairBlocks
 from ..geometry import fundamental_from_cameras, skew
-from .euclidean import relative_poses, triplet_poses
-from .projective import (cameras_collinear_canonical, cameras_general, collinear_basis, lstsq_batched,
+from ..poses import relative_poses, triplet_poses
+from ..projective import (cameras_collinear_canonical, cameras_general, collinear_basis, lstsq_batched,
                          refine_third_camera, solve_third_camera, tensor_equations)
 
 
@@ -50,7 +50,7 @@ def _point_quality(P: np.ndarray, tri_corr, fit: np.ndarray) -> np.ndarray:
     Others: 1 + their tensor fit, so that a triplet whose scale rests on
     matches is preferred wherever one is available.
     """
-    from .projective import _three_view_residuals
+    from ..projective import _three_view_residuals
 
     m = len(P)
     q = NO_MATCHES_PENALTY + fit

@@ -57,7 +57,7 @@ import scipy.linalg
 from scipy.sparse import csr_matrix
 
 from ..errors import Cancelled, InputError
-from ..graph.tracks import Tracks
+from ..tracks import Tracks
 
 _log = logging.getLogger(__name__)
 

@@ -21,8 +21,8 @@ import cv2
 import numpy as np
 
 from ..geometry import projection_from_pose, through_lens
-from ..graph.tracks import Tracks
-from ..graph.viewgraph import ViewGraph
+from ..tracks import Tracks
+from ..viewgraph import ViewGraph
 from ..model import Model
 from ..recovery.triangulate import to_euclidean, triangulate
 from .filtering import clean

@@ -60,7 +60,7 @@ from scipy.optimize import least_squares
 
 from ..errors import Cancelled, InputError, ReconstructionError
 from ..geometry import project_to_so3, rotation_angle_deg, skew
-from ..graph.tracks import Tracks
+from ..tracks import Tracks
 from .projective import (LMSettings, _dlt, as_homogeneous, householder_to_last, refine_points, robust_cost,
                          schur_levenberg_marquardt, tangent_jacobian, tangent_step)
 

@@ -104,7 +104,7 @@ def synthetic_result(layout: str = "mixed", n: int = 8, method: str = "vc", seed
     Built with the same pipeline stages the GUI calls, minus BA (so it takes a fraction of a second).
     """
     from core import pipeline
-    from core.graph.tracks import build_tracks
+    from core.tracks import build_tracks
     from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 
     scene = make_scene(SceneOptions(layout=layout, n_cameras=n, n_points=60 * n, seed=seed))

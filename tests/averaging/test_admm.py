@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from core.averaging.admm import AveragingOptions, average
-from core.averaging.nview import PairBlocks, hartley_normalisers, normalise_blocks, spectrum, triplet_consistency
+from core.nview import PairBlocks, hartley_normalisers, normalise_blocks, spectrum, triplet_consistency
 from core.averaging.projections import (project_consistent_essential, project_essential_blocks, project_paired,
                                         project_rank, triangle_norms)
 from core.geometry import project_to_so3, skew, unit_frobenius

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from core.averaging.nview import (PairBlocks, collinear_e_block_residual, hartley_normalisers, normalise_blocks,
+from core.nview import (PairBlocks, collinear_e_block_residual, hartley_normalisers, normalise_blocks,
                                   nview_from_cameras, satisfies_collinear_e, satisfies_collinear_f,
                                   satisfies_general_position, spectrum, triplet_consistency)
 from core.geometry import projection_from_pose
@@ -103,7 +103,7 @@ def test_triplet_consistency_score():
 
 @pytest.mark.parametrize("layout", ["random", "line"])
 def test_realisability_is_zero_for_consistent_triplets_and_sees_a_wrong_tensor_when_collinear(layout):
-    from core.averaging.nview import triplet_realisability
+    from core.nview import triplet_realisability
 
     s = make_scene(SceneOptions(layout=layout, n_cameras=6, n_points=300, seed=1))
     g = measure(s, MeasureOptions(exact=True, calibrated=False))

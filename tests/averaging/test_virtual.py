@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from core.averaging.nview import PairBlocks, satisfies_general_position
+from core.nview import PairBlocks, satisfies_general_position
 from core.geometry import fundamental_from_cameras, projection_from_pose, skew
 from core.graph.cover import build_cover
-from core.graph.tracks import build_tracks
+from core.tracks import build_tracks
 from core.solver import add_virtual_cameras, measured_blocks, normalisers
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 

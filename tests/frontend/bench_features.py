@@ -23,8 +23,8 @@ from core.frontend.matching import MatchOptions
 from core.frontend.pairing import sequential_pairs
 from core.frontend.run import match_pair
 from core.geometry import project_to_so3, rotation_angle_deg, skew
-from core.graph.tracks import build_tracks
-from core.graph.viewgraph import ViewGraph
+from core.tracks import build_tracks
+from core.viewgraph import ViewGraph
 from core.io.calibration import read_calibration
 from core.io.images import list_images
 

@@ -11,7 +11,7 @@ from core.errors import Cancelled
 from core.frontend.features import FeatureOptions
 from core.frontend.matching import MatchOptions
 from core.frontend.run import FrontendOptions, extract_and_match
-from core.graph.tracks import build_tracks
+from core.tracks import build_tracks
 from core.io.calibration import read_calibration
 from core.frontend.database import read_database
 from core.io.images import list_images

@@ -11,7 +11,7 @@ from scipy.sparse.csgraph import connected_components
 
 from core.graph.collinearity import angle_cos, epipole_ratio, triplet_epipoles
 from core.graph.cover import _connect, _prune, _triplet_graph, build_cover, spanning_tree_union, triangles
-from core.averaging.nview import PairBlocks
+from core.nview import PairBlocks
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 
 

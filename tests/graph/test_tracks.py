@@ -4,7 +4,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from core.graph.tracks import Tracks, build_tracks
+from core.tracks import Tracks, build_tracks
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 
 

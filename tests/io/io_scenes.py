@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from core.geometry import projection_from_pose
-from core.graph.tracks import Tracks
+from core.tracks import Tracks
 from core.model import Model
 from core.synthetic import SceneOptions, make_scene
 

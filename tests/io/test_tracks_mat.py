@@ -6,7 +6,7 @@ import pytest
 import scipy.io
 
 from core.errors import InputError
-from core.graph.tracks import build_tracks
+from core.tracks import build_tracks
 from core.io.tracks_mat import read_tracks_mat
 from io_scenes import data_path
 

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from core.averaging.nview import (PairBlocks, hartley_normalisers, normalise_blocks, nview_from_cameras,
+from core.nview import (PairBlocks, hartley_normalisers, normalise_blocks, nview_from_cameras,
                                   satisfies_collinear_e, satisfies_collinear_f, satisfies_general_position,
                                   spectrum)
 from core.errors import ReconstructionError
 from core.evaluate import pose_errors
 from core.geometry import projection_from_pose
-from core.recovery.projective import cameras_general, triangulate_two
+from core.projective import cameras_general, triangulate_two
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 from tests.helpers import mean_baseline, solve_scene, true_reprojection_error
 

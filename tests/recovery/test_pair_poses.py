@@ -3,7 +3,7 @@
 import numpy as np
 
 from core.geometry import rotation_about, rotation_angle_deg, skew
-from core.recovery.euclidean import relative_poses
+from core.poses import relative_poses
 from core.solver import _keeps_triplet_shapes
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 
 from core.evaluate import pose_errors
-from core.graph.tracks import Tracks
+from core.tracks import Tracks
 from core.recovery.positions import refine_positions
 from core.synthetic import SceneOptions, make_scene
 
@@ -71,7 +71,7 @@ def test_r4_on_a_long_straight_trajectory_gets_its_centres_from_the_tracks():
 
     from core import pipeline
     from core.benchmark.scale import _trajectory_scene
-    from core.graph.tracks import build_tracks
+    from core.tracks import build_tracks
     from core.synthetic import MeasureOptions, measure
 
     s = _trajectory_scene(45, 60, 0)

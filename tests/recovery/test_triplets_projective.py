@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from core.averaging.nview import PairBlocks, hartley_normalisers, normalise_blocks
-from core.recovery.projective import cameras_collinear_canonical
+from core.nview import PairBlocks, hartley_normalisers, normalise_blocks
+from core.projective import cameras_collinear_canonical
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 
 

@@ -6,7 +6,7 @@ import numpy as np
 
 from core.evaluate import pose_errors
 from core.graph.cover import build_cover
-from core.graph.tracks import Tracks, build_tracks, tied_groups
+from core.tracks import Tracks, build_tracks, tied_groups
 from core.solver import average_tensors, recover_models
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 from tests.helpers import mean_baseline

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.graph.tracks import Tracks
+from core.tracks import Tracks
 from core.synthetic import Scene, SceneOptions, make_scene
 
 

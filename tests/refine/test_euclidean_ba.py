@@ -8,7 +8,7 @@ import pytest
 
 from core.errors import Cancelled
 from core.geometry import projection_from_pose, rotation_about
-from core.graph.tracks import Tracks
+from core.tracks import Tracks
 from core.model import Model
 from core.refine.euclidean import bundle_adjust
 from core.synthetic import SceneOptions, make_scene

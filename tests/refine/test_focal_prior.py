@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from core import pipeline
-from core.graph.tracks import build_tracks
+from core.tracks import build_tracks
 from core.pipeline import Inputs, PipelineOptions
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 

@@ -9,7 +9,7 @@ import pytest
 from core import pipeline
 from core.errors import ReconstructionError
 from core.geometry import projection_from_pose
-from core.graph.tracks import Tracks
+from core.tracks import Tracks
 from core.model import Model
 from core.pipeline import PipelineOptions
 from core.refine.filtering import drop_weak_cameras, min_observations

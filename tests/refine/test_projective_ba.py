@@ -7,7 +7,7 @@ import pytest
 from refine_scenes import projective_start, random_projective, sphinx_like_visibility, tracks_from_scene
 
 from core.errors import Cancelled, InputError
-from core.graph.tracks import Tracks
+from core.tracks import Tracks
 from core.refine import projective as pr
 from core.refine.projective import ProjectiveBAOptions, projective_bundle_adjust
 from core.synthetic import SceneOptions, make_scene

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.graph.tracks import build_tracks
+from core.tracks import build_tracks
 from core.model import Model
 from core.pipeline import Inputs, PipelineOptions, refine
 from core.recovery.triangulate import to_euclidean, triangulate

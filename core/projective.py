@@ -19,7 +19,7 @@ from itertools import permutations
 
 import numpy as np
 
-from ..geometry import skew, vex
+from .geometry import skew, vex
 
 _PERMS = np.array(list(permutations(range(3))))  # (6, 3)
 _SIGNS = np.array([[1 - 2 * ((k >> b) & 1) for b in range(3)] for k in range(8)], float)  # (8, 3)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import essential_rotations, project_to_so3, rotation_angle_deg
+from .geometry import essential_rotations, project_to_so3, rotation_angle_deg
 from .projective import solve_third_camera
 
 

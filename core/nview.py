@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import skew, unit_frobenius
-from ..recovery.projective import fundamental_product, realising_cameras, skew_equations
+from .geometry import skew, unit_frobenius
+from .projective import fundamental_product, realising_cameras, skew_equations
 
 
 @dataclass

@@ -1,0 +1,32 @@
+"""Triplets as the nodes of a graph: two are neighbours when they share a pair of cameras.
+
+The cover connects its triplets through this graph, and stitching walks it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def triplet_adjacency(triplets: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Edges (u, v) between triplets that share a pair (two cameras).
+
+    For a pair in k triplets, each is joined to that pair's first triplet and
+    to the next one (a star plus a chain), which keeps the graph connected in
+    the same way as all k(k-1)/2 edges but with O(k) of them.
+    """
+    t = np.sort(triplets, axis=1)
+    m = len(t)
+    keys = np.concatenate([t[:, 0] * n + t[:, 1], t[:, 0] * n + t[:, 2], t[:, 1] * n + t[:, 2]])
+    owner = np.tile(np.arange(m), 3)
+    order = np.lexsort((owner, keys))
+    k, o = keys[order], owner[order]
+    same = k[1:] == k[:-1]
+    chain_u, chain_v = o[:-1][same], o[1:][same]
+    first = np.searchsorted(k, k, side="left")
+    star = first != np.arange(len(k))
+    star_u, star_v = o[first][star], o[star]
+    u = np.concatenate([chain_u, star_u])
+    v = np.concatenate([chain_v, star_v])
+    e = np.unique(np.sort(np.stack([u, v], 1), axis=1), axis=0) if len(u) else np.zeros((0, 2), int)
+    return e[:, 0], e[:, 1]
