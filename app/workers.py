@@ -32,12 +32,12 @@ from core.progress import StageEvent
 
 log = logging.getLogger("app.run")
 
-# Modules core imports lazily inside its stages. Importing a C extension holds the GIL for a
-# few hundred milliseconds (pycolmap's module init), which would freeze the GUI thread if it
-# first happened on the worker; `preload()` imports them on the GUI thread at start-up instead.
-PRELOAD = ("pycolmap", "cv2", "scipy.sparse.csgraph", "scipy.optimize", "core.frontend.run", "core.io.images",
-           "core.io.colmap_db", "core.io.calibration", "core.io.exif", "core.io.tracks_mat", "core.io.output",
-           "core.refine.euclidean", "core.refine.projective", "core.refine.selfcalib", "core.io.colmap_model")
+# Third-party C extensions that core imports only where it uses them, so that a spawned pool worker or
+# `linea --help` does not pay for them. Importing one holds the GIL for a few hundred milliseconds
+# (pycolmap's module init), which would freeze the GUI thread if it first happened on the worker;
+# `preload()` imports them on the GUI thread at start-up instead. Core's own modules need no preloading:
+# `core.pipeline` imports every stage.
+PRELOAD = ("pycolmap", "cv2", "scipy.sparse.csgraph", "scipy.optimize", "scipy.io")
 
 
 def preload() -> None:

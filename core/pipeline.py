@@ -10,6 +10,8 @@ threads, so a rerun after changing a cover option can skip the front end.
 from __future__ import annotations
 
 import logging
+import shutil
+import sqlite3
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -19,19 +21,36 @@ import numpy as np
 
 from . import __version__
 from .averaging.admm import AveragingOptions, AveragingResult
-from .nview import PairBlocks
 from .averaging.virtual import VirtualCameras
 from .errors import Cancelled, InputError, ReconstructionError
-from .progress import Progress, StageEvent, for_stage
+from .frontend.database import read_database
 from .frontend.features import FeatureOptions
 from .frontend.matching import MatchOptions
-from .frontend.run import FrontendOptions
+from .frontend.run import FrontendOptions, extract_and_match
+from .geometry import projection_from_pose
+from .graph.baseline import drop_pairs, no_baseline_pairs
 from .graph.cover import CoverOptions, TripletCover, build_cover
-from .tracks import Tracks, build_tracks
-from .viewgraph import ViewGraph
+from .io.calibration import K_from_focal, read_calibration
+from .io.colmap_db import read_only_uri
+from .io.exif import intrinsics_from_exif
+from .io.images import list_images, natural_key
+from .io.output import (atomic_output_dir, build_report, write_cameras_json, write_points, write_report,
+                        write_sparse_models)
+from .io.tracks_mat import read_tracks_mat
 from .model import Model
+from .nview import PairBlocks
+from .progress import Progress, StageEvent, for_stage
+from .recovery.triangulate import to_euclidean, triangulate
+from .refine.euclidean import bundle_adjust, shares_intrinsics
+from .refine.filtering import (MIN_MODEL_CAMERAS, abnormal_cameras, clean, drop_weak_cameras, min_observations,
+                               unregister)
+from .refine.projective import ProjectiveBAOptions, projective_bundle_adjust
+from .refine.resection import register_remaining
+from .refine.selfcalib import metric_upgrade
 from .solver import (Averaged, SolverOptions, add_virtual_cameras, average_tensors, builds_virtual_cameras,
                      calibrated_path, choose_method, recover_models)
+from .tracks import Tracks, build_tracks
+from .viewgraph import ViewGraph
 
 log = logging.getLogger(__name__)
 
@@ -99,8 +118,6 @@ class Result:
         return self.averaged.calibrated
 
     def report(self) -> dict:
-        from .io.output import build_report
-
         g = self.inputs.graph
         n_reg = int(_registered(self.models, g.n_images).sum())  # an image in two models counts once
         err = _mean_error(self.models)
@@ -208,8 +225,6 @@ FOCAL_PRIOR_CHANGE = 0.10
 def resolve_intrinsics(options: PipelineOptions, names, paths, sizes) -> tuple[np.ndarray | None, str, bool]:
     """K per image, where it came from (file, focal, a calibration file beside the images, EXIF, or none), and
     whether it is a prior that bundle adjustment refines (EXIF, --focal) rather than a calibration."""
-    from .io.calibration import K_from_focal, read_calibration
-
     given = [options.calibration is not None, options.focal is not None, options.uncalibrated]
     if sum(given) > 1:
         raise InputError("give at most one of --calibration, --focal and --uncalibrated")
@@ -230,8 +245,6 @@ def resolve_intrinsics(options: PipelineOptions, names, paths, sizes) -> tuple[n
             if (folder / name).is_file():
                 return (read_calibration(folder / name, n, sizes), f"file {folder / name} (found beside the images)",
                         False)
-        from .io.exif import intrinsics_from_exif
-
         K = intrinsics_from_exif(paths, sizes)
         if K is not None:
             return K, "EXIF focal length", True
@@ -245,9 +258,6 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
     kind = input_kind(path)
     t0 = time.perf_counter()
     if kind == "images":
-        from .frontend.run import extract_and_match
-        from .io.images import list_images
-
         images = list_images(path)
         K, source, prior = resolve_intrinsics(options, images.names, images.paths, images.sizes)
         _check(cancel)
@@ -255,8 +265,6 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
         timings = dict(graph.info.get("timings_s", {}))
         images_dir = path
     elif kind == "database":
-        from .frontend.database import read_database
-
         K, prior = None, False
         source = "COLMAP database cameras"
         if options.calibration is not None or options.focal is not None or options.uncalibrated:
@@ -272,8 +280,6 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
         timings = {"features": 0.0, "matching": time.perf_counter() - t0}
         images_dir = None
     else:
-        from .io.tracks_mat import read_tracks_mat
-
         graph, tracks = read_tracks_mat(path)
         source = "none (track files are uncalibrated)"
         timings = {"features": 0.0, "matching": time.perf_counter() - t0}
@@ -288,8 +294,6 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
 
 def screen_baselines(graph: ViewGraph, threshold_px: float = 1.0) -> ViewGraph:
     """Drop pairs without a baseline (pure rotation, a camera standing still); refuse when all are."""
-    from .graph.baseline import drop_pairs, no_baseline_pairs
-
     bad, why = no_baseline_pairs(graph, threshold_px)
     graph.info["no_baseline_pairs"] = [[graph.names[i], graph.names[j]] for i, j in graph.pairs[bad]]
     graph.info["baseline_measure"] = why["measure"]
@@ -305,11 +309,6 @@ def screen_baselines(graph: ViewGraph, threshold_px: float = 1.0) -> ViewGraph:
 
 def _database_images(path: Path):
     """Names and sizes of a database's images, in Linea's (natural sort) order."""
-    import sqlite3
-
-    from .io.colmap_db import read_only_uri
-    from .io.images import natural_key
-
     con = sqlite3.connect(read_only_uri(path), uri=True)
     try:
         rows = con.execute("SELECT images.name, cameras.width, cameras.height FROM images JOIN cameras "
@@ -376,10 +375,6 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
     so) is left out. Then a camera that sees too few of its model's points is not registered, and a model left with
     fewer than three cameras is left out (`refine.filtering`); when none is left, ReconstructionError.
     """
-    from .refine.euclidean import bundle_adjust, shares_intrinsics
-    from .refine.filtering import (MIN_MODEL_CAMERAS, abnormal_cameras, clean, drop_weak_cameras, min_observations,
-                                   unregister)
-
     out, notes = [], []
     cameras = np.array([max(m.n_registered, 1) for m in models], float)
     ends = np.cumsum(cameras) / max(cameras.sum(), 1.0)  # a model's share of the stage: its cameras
@@ -454,8 +449,6 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
 
 def _resect(m: Model, inputs: Inputs, options: PipelineOptions, name: str) -> Model:
     """`m` with the images its points place (`refine.resection`), which its info lists under "resected"."""
-    from .refine.resection import register_remaining
-
     grown, added = register_remaining(m, inputs.graph, inputs.tracks, options.seed)
     if not added:
         return m
@@ -484,11 +477,6 @@ def _upgrade(m: Model, options: PipelineOptions, cancel, progress=None) -> Model
     with little rotation is close to a critical motion), the model says so
     in its info, and the report asks the user for a focal length.
     """
-    from .geometry import projection_from_pose
-    from .recovery.triangulate import to_euclidean, triangulate
-    from .refine.projective import ProjectiveBAOptions, projective_bundle_adjust
-    from .refine.selfcalib import metric_upgrade
-
     P, X = m.P, np.c_[m.points, np.ones(len(m.points))]
     projective_ba = {}
     if options.bundle_adjustment:
@@ -746,10 +734,6 @@ def write_outputs(result: Result, out: str | Path, overwrite: bool = False, cach
     The front end's cache (a COLMAP database with Linea's notes beside it),
     when given, is copied in too, so the next run into `out` reuses it.
     """
-    import shutil
-
-    from .io.output import atomic_output_dir, write_cameras_json, write_points, write_report, write_sparse_models
-
     with atomic_output_dir(out, overwrite=overwrite) as tmp:
         write_report(tmp / "report.json", result.report())
         write_cameras_json(tmp / "cameras.json", result.models, result.models_before_ba, result.calibrated)
