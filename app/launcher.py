@@ -25,6 +25,7 @@ from PySide6.QtGui import QImage
 from PySide6.QtWidgets import QApplication
 
 from core.errors import EXIT_CANCELLED, EXIT_INPUT, EXIT_INTERNAL, EXIT_OK, EXIT_RECONSTRUCTION, InputError
+from core.methods import CHOICES as METHOD_CHOICES
 from core.pipeline import PipelineOptions
 from core.solver import VIRTUAL_CAMERAS
 
@@ -48,7 +49,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--size", help="window size WxH (default 1600x1000, or less to fit the screen)")
     p.add_argument("--save-project", metavar="DIR", help="save the project here after the run")
     g = p.add_argument_group("settings (default: core's defaults, as in linea reconstruct)")
-    g.add_argument("--method", choices=["auto", "vc", "r4", "gpsfm", "gesfm"])
+    g.add_argument("--method", choices=METHOD_CHOICES)
     g.add_argument("--virtual-cameras", choices=VIRTUAL_CAMERAS)
     cal = g.add_mutually_exclusive_group()
     cal.add_argument("--calibration", metavar="FILE")

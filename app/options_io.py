@@ -27,6 +27,10 @@ def options_to_dict(options: Any) -> dict:
     return out
 
 
+# settings that earlier versions saved and that no longer exist, read without a warning
+RETIRED = {"solver.method"}  # never read: the method is PipelineOptions.method
+
+
 def options_from_dict(data: dict, cls=PipelineOptions, unknown: list[str] | None = None, prefix: str = ""):
     """Rebuild `cls` from `data`; keys `cls` does not know are appended to `unknown`."""
     default = cls()
@@ -34,7 +38,7 @@ def options_from_dict(data: dict, cls=PipelineOptions, unknown: list[str] | None
     kwargs = {}
     for key, value in (data or {}).items():
         if key not in names:
-            if unknown is not None:
+            if unknown is not None and prefix + key not in RETIRED:
                 unknown.append(prefix + key)
             continue
         current = getattr(default, key)

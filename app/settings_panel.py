@@ -20,21 +20,15 @@ from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFileDialog
 from core.errors import InputError
 from core.frontend.run import FrontendOptions
 from core.graph.cover import CoverOptions
+from core.methods import AUTO
+from core.methods import METHODS as CORE_METHODS
 from core.pipeline import PipelineOptions
 from core.solver import VIRTUAL_CAMERAS
 
 from .views.panel import compact
 
-METHODS = [
-    ("auto", "Auto", "Picks R4 when the whole set of cameras is on one line, VC otherwise, and says why in the log."),
-    ("vc", "VC: virtual cameras", "Keeps collinear triplets and gives each one a virtual camera off the line "
-     "(paper §4.2), then averages in general position. Linea's method for mixed and forward motion."),
-    ("r4", "R4: rank-4 averaging", "Averages consecutive triplets (i-1, i, i+1) with the rank-4 constraint of "
-     "collinear centres (paper §4.1). For image sequences whose centres are all on one line."),
-    ("gpsfm", "GPSFM", "Projective averaging of fundamental matrices (rank 6). Drops collinear triplets, as the "
-     "reference does; fails when too many are collinear."),
-    ("gesfm", "GESFM", "Averaging of essential matrices (calibrated only). Drops collinear triplets."),
-]
+METHODS = [(AUTO, "Auto", "Picks R4 when the whole set of cameras is on one line, VC otherwise, and says why in the "
+            "log.")] + [(m.name, m.label, m.summary) for m in CORE_METHODS.values()]
 CALIBRATIONS = [
     ("file", "From file", "Intrinsics from a file: KITTI calib.txt, a 3×3 K.txt, or COLMAP cameras.txt/.bin."),
     ("focal", "Focal length", "One focal length in pixels for every image; the principal point is the image centre."),

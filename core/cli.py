@@ -77,12 +77,13 @@ def _reconstruct_arguments(p):
     from .averaging.admm import ESSENTIAL_CONSTRAINTS, AveragingOptions
     from .frontend.features import BACKENDS, FeatureOptions
     from .graph.cover import CoverOptions
+    from .methods import AUTO, CHOICES
     from .pipeline import REFINE_FOCAL, PipelineOptions
     from .solver import REFINE_STEPS, VIRTUAL_CAMERAS, SolverOptions
 
     p.add_argument("input", help="image folder, COLMAP database (.db) or track file (.mat)")
     p.add_argument("--out", required=True, help="output folder (report.json, cameras.json, sparse/, points.ply)")
-    p.add_argument("--method", default="auto", choices=["auto", "vc", "r4", "gpsfm", "gesfm"],
+    p.add_argument("--method", default=AUTO, choices=CHOICES,
                    help="auto picks R4 for uncalibrated input whose whole set of cameras is on one line, VC otherwise")
     cal = p.add_mutually_exclusive_group()
     cal.add_argument("--calibration", help="KITTI calib.txt, 3x3 K.txt, or COLMAP cameras.txt/cameras.bin")

@@ -37,6 +37,7 @@ from .io.images import list_images, natural_key
 from .io.output import (atomic_output_dir, build_report, write_cameras_json, write_points, write_report,
                         write_sparse_models)
 from .io.tracks_mat import read_tracks_mat
+from .methods import AUTO, METHODS
 from .model import Model
 from .nview import PairBlocks
 from .progress import Progress, StageEvent, for_stage
@@ -62,7 +63,7 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 class PipelineOptions:
     """Everything `linea reconstruct` can be told. Defaults are the documented ones."""
 
-    method: str = "auto"  # auto | vc | r4 | gpsfm | gesfm
+    method: str = AUTO  # or a name of methods.METHODS
     calibration: str | None = None  # KITTI calib.txt, 3x3 K.txt, COLMAP cameras.txt/.bin
     focal: float | None = None  # pixels; principal point at the image centre
     uncalibrated: bool = False
@@ -143,7 +144,8 @@ class Result:
             "bundle_adjustment": self.options.bundle_adjustment, "seed": self.options.seed,
             "refine": self.options.solver.refine if self.calibrated else None,
             "virtual_cameras": self.options.solver.virtual_cameras,
-            "virtual_cameras_enabled": self.method == "vc" and builds_virtual_cameras(self.options.solver, self.calibrated),
+            "virtual_cameras_enabled": (METHODS[self.method].virtual_cameras
+                                        and builds_virtual_cameras(self.options.solver, self.calibrated)),
             "notes": self.notes,
         }
         tri = dict(self.cover.summary(), virtual_cameras=0 if v is None else int(v.n))
@@ -329,22 +331,23 @@ def make_cover(graph: ViewGraph, options: PipelineOptions, progress=None) -> tup
     """Pick the method (auto) and build its triplet cover."""
     method = options.method
     decision = {"picked": method, "reason": "set by the user, not picked by auto"}
-    if method == "auto":
+    if method == AUTO:
         method, decision = choose_method(graph, options.solver.cover, options.seed)
     calibrated_path(graph, method)  # fails early when gesfm has no calibration
     cover = build_cover(graph, method, options.solver.cover, progress=for_stage(progress, "cover"))
     cover.decision = decision
     if not cover.kept.any():
         raise ReconstructionError(f"the {method} triplet cover is empty: no usable triplet of images"
-                                  + (" (every triplet is collinear: try --method vc or r4)" if method in ("gpsfm", "gesfm") else ""))
+                                  + (" (every triplet is collinear: try --method vc or r4)"
+                                     if METHODS[method].drops_collinear else ""))
     return method, decision, cover
 
 
 def run_averaging(inputs: Inputs, cover: TripletCover, options: PipelineOptions, progress=None, cancel=None) -> Averaged:
     graph = inputs.graph
     virtual = None
-    if cover.method == "vc":
-        calibrated = calibrated_path(graph, "vc")
+    if METHODS[cover.method].virtual_cameras:
+        calibrated = calibrated_path(graph, cover.method)
         if builds_virtual_cameras(options.solver, calibrated):
             virtual = add_virtual_cameras(graph, inputs.tracks, cover, calibrated, options.solver)
     return average_tensors(graph, cover, virtual, options.solver, progress=for_stage(progress, "averaging"),

@@ -15,27 +15,27 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .averaging.admm import AveragingOptions, AveragingResult, average
-from .nview import PairBlocks, hartley_normalisers, normalise_blocks
 from .averaging.virtual import VirtualCameras, build_virtual_cameras, choose_matches
 from .errors import Cancelled, InputError, ReconstructionError
 from .geometry import normalised_points, projection_from_pose, unit_frobenius
 from .graph.collinearity import triplet_epipoles
 from .graph.cover import CoverOptions, TripletCover, measure_triplets, spanning_tree_union, triangles
-from .tracks import MIN_SHARED_POINTS, Tracks, tied_groups, triplet_correspondences
-from .viewgraph import ViewGraph, pair_correspondences
+from .methods import METHODS, R4, VC
 from .model import Model
+from .nview import PairBlocks, hartley_normalisers, normalise_blocks
 from .poses import relative_poses
 from .recovery.one_line import baseline_spread_deg
 from .recovery.positions import refine_positions
 from .recovery.rotations import average_rotations
 from .recovery.stitch import Stitched, group_median, stitch
 from .recovery.triangulate import depths, to_euclidean, triangulate
-from .refine.filtering import clean, observation_errors, pixel_errors
 from .recovery.triplets import recover_euclidean, recover_projective
+from .refine.filtering import clean, observation_errors, pixel_errors
+from .tracks import MIN_SHARED_POINTS, Tracks, tied_groups, triplet_correspondences
+from .viewgraph import ViewGraph, pair_correspondences
 
 log = logging.getLogger(__name__)
 
-METHODS = ("auto", "vc", "r4", "gpsfm", "gesfm")
 # Calibrated refinement after the paper's chain (averaged tensors -> cameras per triplet -> stitching),
 # each step adding to the one before: none is the paper's chain alone; rotations also uses each pair's
 # measured rotation in the triplets and re-averages rotations over every verified pair
@@ -49,7 +49,6 @@ VIRTUAL_CAMERAS = ("auto", "on", "off")
 
 @dataclass(frozen=True)
 class SolverOptions:
-    method: str = "auto"
     cover: CoverOptions = field(default_factory=CoverOptions)
     averaging: AveragingOptions = field(default_factory=AveragingOptions)
     max_pair_matches: int = 200  # 2-view inliers per pair used for cheirality
@@ -108,11 +107,11 @@ class Averaged:
 
 def calibrated_path(graph: ViewGraph, method: str) -> bool:
     """Whether the method runs on E (calibrated) or F for this graph."""
-    if method == "gesfm" and not graph.calibrated:
-        raise InputError("gesfm averages essential matrices and needs calibrated images (give --calibration or --focal)")
-    if method == "gpsfm":
-        return False
-    return graph.calibrated
+    m = METHODS[method]
+    if m.needs_calibration and not graph.calibrated:
+        raise InputError(f"{method} averages essential matrices and needs calibrated images (give --calibration "
+                         "or --focal)")
+    return m.on_essentials(graph.calibrated)
 
 
 def choose_method(graph: ViewGraph, options: CoverOptions = CoverOptions(), seed: int = 0) -> tuple[str, dict]:
@@ -141,13 +140,13 @@ def choose_method(graph: ViewGraph, options: CoverOptions = CoverOptions(), seed
     limit = float(np.degrees(np.arccos(options.angle_cos_threshold)))
     spread = baseline_spread_deg(graph, options.min_inliers, seed) if frac == 1.0 else None
     one_line = frac == 1.0 and spread <= limit
-    method = "r4" if one_line and not graph.calibrated else "vc"
+    method = R4.name if one_line and not graph.calibrated else VC.name
     if frac < 1.0:
         why = f"{(~col).sum()} of {len(col)} candidate triplets are in general position"
     elif not one_line:
         why = (f"every candidate triplet is collinear, but the cameras are not on one line: a camera's baselines are "
                f"{spread:.1f} deg off the set's axis (an arc, a turn or a loop; R4 assumes one line)")
-    elif method == "vc":
+    elif method == VC.name:
         why = (f"the cameras are on one line (every camera's baselines within {spread:.1f} deg of it), and the "
                "input is calibrated: there VC is as accurate as R4 and holds long sequences, where R4 drifts")
     else:
@@ -220,19 +219,18 @@ def add_virtual_cameras(graph: ViewGraph, tracks: Tracks, cover: TripletCover, c
 def average_tensors(graph: ViewGraph, cover: TripletCover, virtual: VirtualCameras | None,
                     options: SolverOptions = SolverOptions(), progress=None, cancel=None) -> Averaged:
     """Normalise, enrich with virtual cameras, and run the ADMM of the cover's method."""
-    method = cover.method
-    calibrated = calibrated_path(graph, method)
+    method = METHODS[cover.method]
+    calibrated = calibrated_path(graph, method.name)
     N = normalisers(graph, calibrated)
     real = measured_blocks(graph, N, calibrated)
     kept = cover.kept
     tri = cover.triplets[kept]
     col = cover.collinear[kept]
-    if method == "r4":
-        setting = "r4e" if calibrated else "r4f"
+    setting = method.averaging(calibrated)
+    if method.rank4:
         triplets, collinear, recover = tri, np.ones(len(tri), bool), np.ones(len(tri), bool)
     else:
-        setting = "gesfm" if calibrated else "gpsfm"
-        if method == "vc":
+        if method.virtual_cameras:
             # collinear triplets are averaged with their virtual cameras and then recovered like
             # R4's: the position along their line comes from all their 3-view matches, which is
             # far steadier than the single match behind their virtual camera
@@ -243,7 +241,7 @@ def average_tensors(graph: ViewGraph, cover: TripletCover, virtual: VirtualCamer
             triplets, collinear, recover = tri, np.zeros(len(tri), bool), np.ones(len(tri), bool)
     n_total = graph.n_images
     blocks = real
-    if method == "vc" and virtual is not None and virtual.n:
+    if method.virtual_cameras and virtual is not None and virtual.n:
         n_total = graph.n_images + virtual.n
         blocks = PairBlocks(n_total, np.concatenate([real.pairs, virtual.pairs]), np.concatenate([real.blocks, virtual.blocks]))
         vt = virtual.triplets()
@@ -251,7 +249,7 @@ def average_tensors(graph: ViewGraph, cover: TripletCover, virtual: VirtualCamer
         collinear = np.concatenate([collinear, np.zeros(len(vt), bool)])
         recover = np.concatenate([recover, np.ones(len(vt), bool)])
     if len(triplets) == 0:
-        raise ReconstructionError(f"the {method} cover is empty: no usable triplet of images")
+        raise ReconstructionError(f"the {method.name} cover is empty: no usable triplet of images")
     res = average(blocks, triplets, setting, options.averaging, progress=progress, cancel=cancel, collinear=collinear)
     if not res.converged and not (cancel is not None and cancel()):
         log.warning("the %s averaging stopped at its cap of %d iterations without converging (primal %.1e, dual "

@@ -23,6 +23,8 @@ from PySide6.QtGui import QBrush, QColor, QFont, QPainter, QPainterPath, QPen, Q
 from PySide6.QtWidgets import (QCheckBox, QDialog, QGraphicsItem, QHBoxLayout, QLabel, QPushButton, QSplitter, QTextBrowser,
                                QVBoxLayout, QWidget)
 
+from core.methods import METHODS
+
 from .. import inspect_data, style
 from ..icons import qicon
 from ..screen import fit_to_screen
@@ -249,7 +251,7 @@ class TripletInspector(QDialog):
     # ------------------------------------------------------------------
     def _html(self, t: inspect_data.TripletInfo) -> str:
         r = self.result
-        method = r.cover.method
+        method = METHODS[r.cover.method]
         pill_c = style.ROLE["collinear"] if t.collinear else style.ROLE["normal"]
         status_c = "#3ddc84" if t.kept else style.MUTED
         out = [f'<p><span style="color:{status_c};font-weight:600">{t.status.upper()}</span> &nbsp;'
@@ -269,9 +271,9 @@ class TripletInspector(QDialog):
             act = (f"VC keeps it and adds <b style='color:{style.ROLE['virtual']}'>virtual camera v{t.virtual}</b> "
                    f"(node {t.virtual_node}) at the 3D point of the chosen match, off the line of centres, so the "
                    "triplets it forms with the real cameras are in general position.")
-        elif t.kept and method == "r4":
+        elif t.kept and method.rank4:
             act = "R4 averages consecutive triplets with the rank-4 constraint that collinear centres satisfy."
-        elif t.kept and t.collinear and method == "vc":
+        elif t.kept and t.collinear and method.virtual_cameras:
             act = "Kept, but no usable 3-view match was found for a virtual camera."
         elif t.kept:
             act = "Kept in the cover and averaged in general position."

@@ -17,6 +17,8 @@ import numpy as np
 from PySide6.QtCore import Signal
 from PySide6.QtWidgets import QComboBox, QPushButton, QToolButton, QVBoxLayout, QWidget
 
+from core.methods import METHODS
+
 from .. import inspect_data, layout, style
 from ..icons import qicon
 from .canvas import EdgeItem, GraphCanvas, NodeItem, to_scene
@@ -68,7 +70,7 @@ class CoverView(QWidget):
         self.result = result
         self._adjacency = np.zeros((0, 2), int) if result is None else inspect_data.triplet_adjacency(result.cover.triplets)
         if result is not None:
-            seq = result.options.frontend.pairing == "sequential" or result.cover.method == "r4"
+            seq = result.options.frontend.pairing == "sequential" or METHODS[result.cover.method].rank4
             self.layout_mode.blockSignals(True)
             self.layout_mode.setCurrentIndex(0 if seq else 1)
             self.layout_mode.blockSignals(False)

@@ -14,6 +14,8 @@ from PySide6.QtCore import Qt
 from PySide6.QtWidgets import (QComboBox, QGridLayout, QHBoxLayout, QLabel, QPushButton, QSlider, QToolButton, QVBoxLayout,
                                QWidget)
 
+from core.methods import METHODS
+
 from .. import style
 from ..icons import qicon
 from ..scene_build import SceneBuilder, SceneOptions, scene_data
@@ -112,7 +114,7 @@ class SceneView(QWidget):
         self.model_box.setVisible(result is not None and len(result.models) > 1)
         self.model_box.blockSignals(False)
         if result is not None:  # a path joins frames of a sequence; for an unordered photo set it means nothing
-            seq = result.options.frontend.pairing == "sequential" or result.cover.method == "r4"
+            seq = result.options.frontend.pairing == "sequential" or METHODS[result.cover.method].rank4
             b = self.toggles["path"]
             b.blockSignals(True)
             b.setChecked(seq)

@@ -27,12 +27,13 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
 
 from ..averaging.admm import AveragingOptions, average
+from ..errors import InputError
+from ..methods import METHODS
 from ..nview import PairBlocks, hartley_normalisers, normalise_blocks
 from ..viewgraph import ViewGraph
 from .collinearity import angle_cos, epipole_ratio, pseudo_intrinsics, triplet_epipoles
 from .triplet_graph import triplet_adjacency
 
-METHODS = ("vc", "r4", "gpsfm", "gesfm")
 
 
 @dataclass(frozen=True)
@@ -385,10 +386,13 @@ def _still_connected(kept: np.ndarray, nb: np.ndarray, adj) -> bool:
 
 def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOptions(), progress=None) -> TripletCover:
     """The triplet cover for `method` (vc, r4, gpsfm or gesfm); see the module docstring."""
-    if method not in METHODS:
+    m = METHODS.get(method)
+    if m is None:
         raise ValueError(f"unknown method {method!r}")
+    if m.needs_calibration and not graph.calibrated:
+        raise InputError(f"{method} averages essential matrices and needs calibrated images")
     n = graph.n_images
-    calibrated = graph.calibrated and method != "gpsfm"
+    calibrated = m.on_essentials(graph.calibrated)
     if calibrated:
         blocks = PairBlocks(n, graph.pairs, graph.E).unit_frobenius()
     else:  # pixel F blocks are badly scaled: score them in Hartley-normalised coordinates
@@ -430,13 +434,12 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
     if progress:
         progress(0.2, f"{len(cand)} candidate triplets, {len(allt)} in the full cover")
     ratio, cos, collinear = measure_triplets(graph, allt, options)
-    if method == "gpsfm":  # the reference: the epipole ratio alone decides for fundamental matrices
+    if m.epipoles_decide:  # the reference: the epipole ratio alone decides for fundamental matrices
         collinear = ratio < options.epipole_threshold
-    avg_method = {"vc": "gesfm" if calibrated else "gpsfm", "gpsfm": "gpsfm", "gesfm": "gesfm",
-                  "r4": "r4e" if calibrated else "r4f"}[method]
+    avg_method = m.averaging(calibrated)
     adj = _triplet_graph(allt, n)
     reason = ["dropped: not needed" for _ in range(len(allt))]
-    if method == "r4":
+    if m.rank4:
         kept = in_seq.copy()
         for v in np.flatnonzero(kept):
             reason[v] = "kept: consecutive triplet of the sequence"
@@ -444,7 +447,7 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
     else:
         kept = in_cand | in_seq
         allowed = np.ones(len(allt), bool)
-        if method in ("gpsfm", "gesfm"):
+        if m.drops_collinear:
             for v in np.flatnonzero(collinear):
                 reason[v] = "dropped: collinear (the reference filters collinear triplets)"
             kept &= ~collinear
@@ -456,7 +459,7 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
     # extreme baseline ratios: paths prefer triplets of nearby images
     span_cost = (1.0 + (allt[:, 2] - allt[:, 0] - 2)) if options.sequence_order else None
     kept = _connect(kept, allowed, adj, allt, n, reason, span_cost)
-    if method in ("gpsfm", "gesfm") and kept.any():
+    if m.drops_collinear and kept.any():
         k_adj = _masked(adj, kept)
         _, lab = connected_components(k_adj, directed=False)
         main = np.bincount(lab[kept]).argmax()
@@ -468,7 +471,7 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
         progress(0.5, "triplet error scores")
     error = np.full(len(allt), np.nan)
     error[kept] = triplet_errors(blocks, allt[kept], avg_method, options.error_iterations)
-    if options.prune != "none" and method != "r4":
+    if options.prune != "none" and not m.rank4:
         order = np.flatnonzero(kept)[np.argsort(-error[kept])]
         if options.prune == "bad":
             limit = max(options.max_error, options.bad_error_factor * float(np.median(error[kept])) if kept.any() else 0.0)
