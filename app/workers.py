@@ -30,6 +30,8 @@ from core import pipeline
 from core.errors import Cancelled, InputError, LineaError, ReconstructionError
 from core.progress import StageEvent
 
+from .subprocess_stage import refine_in_subprocess
+
 log = logging.getLogger("app.run")
 
 # Third-party C extensions that core imports only where it uses them, so that a spawned pool worker or
@@ -118,10 +120,6 @@ class PipelineThread(QThread):
             self._last_emit = now
             self.progress.emit(stage, fraction, message)
 
-    def _check(self) -> None:
-        if self._cancel.is_set():
-            raise Cancelled("cancelled by the user")
-
     def run(self) -> None:
         req = self.request
         _lower_priority()
@@ -160,11 +158,9 @@ class PipelineThread(QThread):
         self.succeeded.emit(result)
 
     def _run(self, req: RunRequest) -> pipeline.Result:
-        refine_with = None
-        if req.ba_in_subprocess:
-            from .subprocess_stage import refine_in_subprocess as refine_with
         return pipeline.run(req.path, req.options, self._progress, self._cancel.is_set, req.cache,
-                            previous=req.previous, start=req.start, on_stage=self._on_stage, refine_with=refine_with)
+                            previous=req.previous, start=req.start, on_stage=self._on_stage,
+                            refine_with=refine_in_subprocess if req.ba_in_subprocess else None)
 
 
 def _lower_priority(step: int = 5) -> None:
