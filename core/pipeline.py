@@ -2,9 +2,10 @@
 
 One function per stage, with typed inputs and outputs, a progress callback
 `progress(stage, fraction, message)` and a cancel flag `cancel() -> bool`
-checked between (and, where it can be, inside) stages. `run` chains them and
-times each stage; the GUI calls the same stage functions from its worker
-threads, so a rerun after changing a cover option can skip the front end.
+checked between (and, where it can be, inside) stages. `STAGE_TABLE` lists
+them with what each makes and depends on; `run` walks it and times each
+stage, for the command line, the GUI's worker thread and the benchmarks
+alike, so a rerun after changing a cover option can skip the front end.
 """
 
 from __future__ import annotations
@@ -90,7 +91,6 @@ class Inputs:
     tracks: Tracks
     calibration_source: str
     images_dir: Path | None = None
-    timings: dict = field(default_factory=dict)
     focal_prior: bool = False  # K is a prior to refine (EXIF, --focal, a database's prior), not a calibration
 
 
@@ -258,13 +258,11 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
     """Read the input and build its viewing graph and tracks (features and matching for images)."""
     path = Path(path)
     kind = input_kind(path)
-    t0 = time.perf_counter()
     if kind == "images":
         images = list_images(path)
         K, source, prior = resolve_intrinsics(options, images.names, images.paths, images.sizes)
         _check(cancel)
         graph = extract_and_match(images, K, options.frontend, progress=progress, cancel=cancel, cache=cache)
-        timings = dict(graph.info.get("timings_s", {}))
         images_dir = path
     elif kind == "database":
         K, prior = None, False
@@ -279,19 +277,17 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
             source, prior = "COLMAP database cameras (prior focal lengths)", True
         elif not graph.calibrated and K is None:
             source = "none (the database cameras carry no trusted focal length): uncalibrated"
-        timings = {"features": 0.0, "matching": time.perf_counter() - t0}
         images_dir = None
     else:
         graph, tracks = read_tracks_mat(path)
         source = "none (track files are uncalibrated)"
-        timings = {"features": 0.0, "matching": time.perf_counter() - t0}
-        return Inputs(kind, path, graph, tracks, source, None, timings)  # curated tracks: no baseline screening
+        return Inputs(kind, path, graph, tracks, source)  # curated tracks: no baseline screening
     _check(cancel)
     if len(graph.pairs) == 0:
         raise ReconstructionError(f"{path}: no image pair could be matched and verified (no overlap?)")
     graph = screen_baselines(graph, options.frontend.threshold_px)
     tracks = build_tracks(graph)
-    return Inputs(kind, path, graph, tracks, source, images_dir, timings, focal_prior=prior)
+    return Inputs(kind, path, graph, tracks, source, images_dir, focal_prior=prior)
 
 
 def screen_baselines(graph: ViewGraph, threshold_px: float = 1.0) -> ViewGraph:
@@ -607,10 +603,11 @@ def _refine(r: _Run, made: dict) -> dict:
         models, notes = r.refine_with(before, r.options, r.progress, r.cancel, made["inputs"])
     else:
         models, notes = list(before), []
+    notes = list(notes)
     if len(models) > 1:
-        notes = list(notes) + [f"the viewing graph falls apart: {len(models)} separate models"]
+        notes.append(f"the viewing graph falls apart: {len(models)} separate models")
         log.warning("%s", notes[-1])
-    return {"models": models, "notes": list(notes)}
+    return {"models": models, "notes": notes}
 
 
 def _refine_summary(made: dict) -> dict:
@@ -667,12 +664,17 @@ def run(path: str | Path, options: PipelineOptions = PipelineOptions(), progress
     timings: dict = {}
     emit = on_stage or (lambda event: None)
     for k, stage in enumerate(STAGE_TABLE[:last + 1]):
-        if k < first or (k == 0 and inputs is not None):
-            given = {"inputs": inputs} if k >= first else {name: getattr(previous, name) for name in stage.makes}
-            made.update(given)
+        if k < first:
+            made.update({name: getattr(previous, name) for name in stage.makes})
             for s in stage.reports:
-                timings[s] = float((previous.timings if k < first else inputs.timings).get(s, 0.0))
-                emit(StageEvent(s, "reused", summary="unchanged since the last run" if k < first else "given"))
+                timings[s] = float(previous.timings.get(s, 0.0))
+                emit(StageEvent(s, "reused", summary="unchanged since the last run"))
+            continue
+        if k == 0 and inputs is not None:  # made by the caller, not timed here
+            made["inputs"] = inputs
+            for s in stage.reports:
+                timings[s] = 0.0
+                emit(StageEvent(s, "reused", summary="given"))
             continue
         _check(cancel)
         clock = _StageClock(stage.reports, progress, emit)

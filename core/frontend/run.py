@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..viewgraph import ViewGraph
 from ..parallel import CancelFlag, parallel_map
 from ..progress import Progress, for_stage
+from ..viewgraph import ViewGraph
 from .features import FeatureOptions, Features, extract_features
 from .matching import MatchOptions, match_descriptors
 from .pairing import PAIRINGS, make_pairs

@@ -125,7 +125,7 @@ def _packable(x: list) -> bool:
     """A non-empty list of arrays of one dtype and one row shape: stored as one array and its lengths."""
     if not x or not all(type(a) is np.ndarray and a.ndim >= 1 for a in x):
         return False
-    return len({(a.dtype.str, a.shape[1:]) for a in x}) == 1 and not x[0].dtype.hasobject
+    return len({(a.dtype.str, a.shape[1:]) for a in x}) == 1
 
 
 def _dataclass(by_name: dict, name: str, values: dict):
