@@ -91,7 +91,7 @@ def _apply_cli_settings(window: MainWindow, a) -> None:
     if a.no_ba:
         o = replace(o, bundle_adjustment=False)
     if a.seed is not None:
-        o = replace(o, seed=a.seed, solver=replace(o.solver, seed=a.seed))
+        o = replace(o, seed=a.seed)
     s.set_options(o)
 
 

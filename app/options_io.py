@@ -28,7 +28,8 @@ def options_to_dict(options: Any) -> dict:
 
 
 # settings that earlier versions saved and that no longer exist, read without a warning
-RETIRED = {"solver.method"}  # never read: the method is PipelineOptions.method
+# never read: the method and the seed are PipelineOptions.method and .seed
+RETIRED = {"solver.method", "solver.seed"}
 
 
 def options_from_dict(data: dict, cls=PipelineOptions, unknown: list[str] | None = None, prefix: str = ""):

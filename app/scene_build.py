@@ -19,7 +19,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import inspect_data, style
+from core import explain
+
+from . import style
 
 
 def _rgb(hex_color: str) -> np.ndarray:
@@ -98,11 +100,11 @@ class SceneData:
 
 def scene_data(result, model_index: int = 0) -> SceneData:
     m = result.models[model_index]
-    roles = inspect_data.camera_roles(result)
-    C = inspect_data.centres(m)
+    roles = explain.camera_roles(result)
+    C = explain.centres(m)
     ids = np.flatnonzero(m.registered & np.all(np.isfinite(C), axis=1))
     colors = m.colors if m.colors is not None else np.full((len(m.points), 3), 170, np.uint8)
-    nodes, VC = inspect_data.virtual_centres(m)
+    nodes, VC = explain.virtual_centres(m)
     vt = {}
     v = result.averaged.virtual
     if v is not None:

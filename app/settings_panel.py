@@ -244,7 +244,7 @@ class SettingsPanel(QWidget):
         cover = replace(b.solver.cover, angle_cos_threshold=float(self.angle.value()),
                         epipole_threshold=float(self.epipole.value()), max_error=float(self.max_error.value()))
         seed = int(self.seed.value())
-        solver = replace(b.solver, cover=cover, seed=seed, virtual_cameras=self.virtual.currentData())
+        solver = replace(b.solver, cover=cover, virtual_cameras=self.virtual.currentData())
         return replace(b, method=self.method.currentData(), calibration=calibration, focal=focal,
                        uncalibrated=src == "none", frontend=frontend, solver=solver,
                        bundle_adjustment=self.ba.isChecked(), resection=self.resection.isChecked(), seed=seed)

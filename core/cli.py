@@ -139,7 +139,7 @@ def _options_from_args(a):
     return PipelineOptions(method=a.method, calibration=a.calibration, focal=a.focal, uncalibrated=a.uncalibrated,
                            refine_focal=a.refine_focal,
                            frontend=frontend,
-                           solver=SolverOptions(cover=cover, seed=a.seed, refine=a.refine,
+                           solver=SolverOptions(cover=cover, refine=a.refine,
                                                 virtual_cameras=a.virtual_cameras,
                                                 averaging=AveragingOptions(essential_constraints=a.essential_constraints)),
                            bundle_adjustment=not a.no_ba, resection=not a.no_resection, seed=a.seed)

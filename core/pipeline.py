@@ -120,7 +120,7 @@ class Result:
 
     def report(self) -> dict:
         g = self.inputs.graph
-        n_reg = int(_registered(self.models, g.n_images).sum())  # an image in two models counts once
+        n_reg = int(registered_images(self.models, g.n_images).sum())  # an image in two models counts once
         err = _mean_error(self.models)
         err0 = _mean_error(self.models_before_ba)
         v = self.averaged.virtual
@@ -139,7 +139,7 @@ class Result:
                         "resected": [m.names[i] for i in m.info.get("resected", [])],
                         **_focal_info(m)}
                        for m in self.models],
-            "unregistered": [g.names[i] for i in np.flatnonzero(~_registered(self.models, g.n_images))],
+            "unregistered": [g.names[i] for i in np.flatnonzero(~registered_images(self.models, g.n_images))],
             "n_pairs": int(len(g.pairs)), "pairs": _pair_counts(g), "n_tracks": int(self.inputs.tracks.n_tracks),
             "bundle_adjustment": self.options.bundle_adjustment, "seed": self.options.seed,
             "refine": self.options.solver.refine if self.calibrated else None,
@@ -174,7 +174,8 @@ def _pair_counts(g: ViewGraph) -> dict:
             "used": int(len(g.pairs))}
 
 
-def _registered(models, n):
+def registered_images(models, n: int) -> np.ndarray:
+    """(n,) whether some model registered each image (an image in two models counts once)."""
     r = np.zeros(n, bool)
     for m in models:
         r |= m.registered
@@ -345,13 +346,13 @@ def run_averaging(inputs: Inputs, cover: TripletCover, options: PipelineOptions,
     if METHODS[cover.method].virtual_cameras:
         calibrated = calibrated_path(graph, cover.method)
         if builds_virtual_cameras(options.solver, calibrated):
-            virtual = add_virtual_cameras(graph, inputs.tracks, cover, calibrated, options.solver)
+            virtual = add_virtual_cameras(graph, inputs.tracks, cover, calibrated, options.solver, options.seed)
     return average_tensors(graph, cover, virtual, options.solver, progress=for_stage(progress, "averaging"),
                            cancel=cancel)
 
 
 def run_recovery(inputs: Inputs, averaged: Averaged, options: PipelineOptions, progress=None, cancel=None) -> list[Model]:
-    models = recover_models(inputs.graph, inputs.tracks, averaged, options.solver,
+    models = recover_models(inputs.graph, inputs.tracks, averaged, options.solver, options.seed,
                             progress=for_stage(progress, "recovery"), cancel=cancel)
     if not models:
         raise ReconstructionError("no group of 3 or more cameras could be stitched together")
@@ -387,7 +388,7 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
         upgraded = 0.0 if m.metric else 0.5  # a projective model's metric upgrade, then the BA rounds
         if not m.metric:
             m = _upgrade(m, options, cancel, _span(progress, at(0.0), at(upgraded), f"{name}: metric upgrade"))
-        held = _registered(out, m.n_images)
+        held = registered_images(out, m.n_images)
         if held[m.registered].all():
             notes.append(f"{name} is left out: its cameras are all in a larger model")
             log.info("%s", notes[-1])
@@ -562,6 +563,10 @@ def _input_key(path: Path, o: PipelineOptions):
     return (str(Path(path).resolve()), o.calibration, o.focal, o.uncalibrated, replace(o.frontend, threads=1))
 
 
+def _cover_key(path: Path, o: PipelineOptions):
+    return o.method, o.solver.cover, o.seed if o.method == AUTO else None  # auto samples matches to decide
+
+
 def _input_summary(made: dict) -> dict:
     i = made["inputs"]
     g = i.graph
@@ -619,7 +624,7 @@ def _refine_summary(made: dict) -> dict:
 STAGE_TABLE = (
     Stage("input", ("features", "matching"), ("inputs",), _input_key,
           lambda r, made: {"inputs": load_input(r.path, r.options, r.progress, r.cancel, r.cache)}, _input_summary),
-    Stage("cover", ("cover",), ("method", "decision", "cover"), lambda p, o: (o.method, o.solver.cover),
+    Stage("cover", ("cover",), ("method", "decision", "cover"), _cover_key,
           _cover, _cover_summary),
     Stage("averaging", ("averaging",), ("averaged",), lambda p, o: (o.solver, o.seed),
           lambda r, made: {"averaged": run_averaging(made["inputs"], made["cover"], r.options, r.progress, r.cancel)},

@@ -56,7 +56,6 @@ class SolverOptions:
     average_collinear_triplets: bool = True  # VC: also average the real collinear triplets
     virtual_cameras: str = "auto"  # one of VIRTUAL_CAMERAS (VC only)
     refine: str = "tracks"  # one of REFINE_STEPS (calibrated input)
-    seed: int = 0
 
     def __post_init__(self):
         if self.refine not in REFINE_STEPS:
@@ -173,33 +172,48 @@ def measured_blocks(graph: ViewGraph, N: np.ndarray, calibrated: bool) -> PairBl
     return normalise_blocks(PairBlocks(graph.n_images, graph.pairs, graph.F), N)
 
 
-def _pair_corr(graph: ViewGraph, N: np.ndarray, options: SolverOptions):
-    owner, xi, xj = pair_correspondences(graph, np.arange(len(graph.pairs)), options.max_pair_matches, options.seed)
+def _pair_corr(graph: ViewGraph, N: np.ndarray, options: SolverOptions, seed: int):
+    owner, xi, xj = pair_correspondences(graph, np.arange(len(graph.pairs)), options.max_pair_matches, seed)
     i, j = graph.pairs[owner, 0], graph.pairs[owner, 1]
     return owner, normalised_points(N, i, xi), normalised_points(N, j, xj)
 
 
-def _triplet_corr(tracks: Tracks, triplets: np.ndarray, N: np.ndarray, options: SolverOptions):
-    owner, obs = triplet_correspondences(tracks, triplets, options.max_triplet_matches, options.seed)
-    xs = [normalised_points(N, tracks.image[obs[:, k]], tracks.xy[obs[:, k]]) for k in range(3)]
-    return owner, obs, xs
+def _normalised(tracks: Tracks, obs: np.ndarray, N: np.ndarray) -> list[np.ndarray]:
+    return [normalised_points(N, tracks.image[obs[:, k]], tracks.xy[obs[:, k]]) for k in range(3)]
+
+
+def _triplet_corr(tracks: Tracks, triplets: np.ndarray, N: np.ndarray, options: SolverOptions, seed: int):
+    owner, obs = triplet_correspondences(tracks, triplets, options.max_triplet_matches, seed)
+    return owner, obs, _normalised(tracks, obs, N)
+
+
+def virtual_camera_matches(graph: ViewGraph, tracks: Tracks, triplets: np.ndarray,
+                           options: SolverOptions = SolverOptions(), seed: int = 0):
+    """The 3-view match that would define each triplet's virtual camera, and the candidates it was chosen from.
+
+    Returns owner (k,) and obs (k, 3), the candidates as from
+    `triplet_correspondences`, and best (m,) the chosen one's index into
+    them per triplet (-1: none usable). One rule for VC and for the triplet
+    inspector, which shows it for any triplet.
+    """
+    tri = np.sort(np.asarray(triplets, int).reshape(-1, 3), axis=1)
+    owner, obs = triplet_correspondences(tracks, tri, options.max_triplet_matches, seed)
+    tp = PairBlocks(graph.n_images, graph.pairs, graph.F).triplet_pair_index(tri)
+    xs_px = np.stack([tracks.xy[obs[:, k]] for k in range(3)], 1)
+    best = choose_matches(owner, xs_px, graph.F, tp, triplet_epipoles(graph.F, tp), graph.sizes[tri], len(tri))
+    return owner, obs, best
 
 
 def add_virtual_cameras(graph: ViewGraph, tracks: Tracks, cover: TripletCover, calibrated: bool,
-                        options: SolverOptions = SolverOptions()) -> VirtualCameras | None:
+                        options: SolverOptions = SolverOptions(), seed: int = 0) -> VirtualCameras | None:
     """One virtual camera per collinear triplet of the cover that has a usable 3-view match."""
     anchor = np.flatnonzero(cover.kept & cover.collinear)
     if len(anchor) == 0:
         return None
     N = normalisers(graph, calibrated)
     tri = cover.triplets[anchor]
-    owner, obs, xs = _triplet_corr(tracks, tri, N, options)
-    F = graph.F
-    pb = PairBlocks(graph.n_images, graph.pairs, F)
-    tp = pb.triplet_pair_index(tri)
-    e = triplet_epipoles(F, tp)
-    xs_px = np.stack([tracks.xy[obs[:, k]] for k in range(3)], 1)
-    best = choose_matches(owner, xs_px, F, tp, e, graph.sizes[tri], len(tri))
+    owner, obs, best = virtual_camera_matches(graph, tracks, tri, options, seed)
+    xs = _normalised(tracks, obs, N)
     ok = best >= 0
     if not ok.any():
         return None
@@ -211,7 +225,7 @@ def add_virtual_cameras(graph: ViewGraph, tracks: Tracks, cover: TripletCover, c
     remap[keep_tri] = np.arange(len(keep_tri))
     in_kept = remap[owner] >= 0
     tri_corr = (remap[owner[in_kept]], xs[0][in_kept], xs[1][in_kept], xs[2][in_kept])
-    pair_corr = _pair_corr(graph, N, options) if calibrated else None
+    pair_corr = _pair_corr(graph, N, options, seed) if calibrated else None
     return build_virtual_cameras(graph.n_images, anchor[ok], tri[ok], obs[sel], xs_norm, blocks, calibrated,
                                  pair_corr=pair_corr, tri_corr=tri_corr)
 
@@ -259,7 +273,7 @@ def average_tensors(graph: ViewGraph, cover: TripletCover, virtual: VirtualCamer
 
 
 def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: SolverOptions = SolverOptions(),
-                   min_cameras: int = 3, timings: dict | None = None, progress=None, cancel=None) -> list[Model]:
+                   seed: int = 0, min_cameras: int = 3, timings: dict | None = None, progress=None, cancel=None) -> list[Model]:
     """Cameras per triplet, stitched per connected component, then triangulated: one Model each.
 
     `timings`, if given, receives the seconds spent in triplet recovery and in stitching.
@@ -280,13 +294,13 @@ def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: Sol
     N = avg.N
     real_tri = np.all(tri < n, axis=1)
     phase(0.0, f"3-view matches of {len(tri)} triplets")
-    owner, obs, xs = _triplet_corr(tracks, np.where(real_tri[:, None], tri, 0), N, options)
+    owner, obs, xs = _triplet_corr(tracks, np.where(real_tri[:, None], tri, 0), N, options, seed)
     keep = real_tri[owner]
     tri_corr = (owner[keep], xs[0][keep], xs[1][keep], xs[2][keep])
     Y = avg.result.Y
     pair_rotations = None
     if avg.calibrated:
-        owner_p, xi, xj = _pair_corr(graph, N, options)  # real pairs come first in Y
+        owner_p, xi, xj = _pair_corr(graph, N, options, seed)  # real pairs come first in Y
         measured_R = None
         if options.refine != "none":
             pair_rotations, measured_R = _measured_rotations(graph, owner_p, xi, xj, options.cover.min_inliers)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+from pathlib import Path
+
 import numpy as np
 
 from core.graph.cover import build_cover
@@ -70,3 +73,25 @@ def assert_same_tree(a, b, path: str = "value") -> None:
         assert np.isnan(b), path
     else:
         assert a == b, f"{path}: {a!r} against {b!r}"
+
+
+def synthetic_result(layout: str = "mixed", n: int = 8, method: str = "vc", seed: int = 1, virtual_cameras: str = "on",
+                     refine: str = "tracks"):
+    """A small Result from a synthetic scene (no images, no front end): some triplets collinear, some not.
+
+    Built with the same pipeline stages the GUI calls, minus BA (so it takes a fraction of a second).
+    """
+    from core import pipeline
+    from core.tracks import build_tracks
+    from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
+
+    scene = make_scene(SceneOptions(layout=layout, n_cameras=n, n_points=60 * n, seed=seed))
+    g = measure(scene, MeasureOptions(noise_px=0.3, calibrated=True, seed=seed))
+    inputs = pipeline.Inputs("tracks", Path(f"synthetic-{layout}"), g, build_tracks(g), "synthetic (exact K)")
+    o = pipeline.PipelineOptions(method=method, bundle_adjustment=False)
+    o = replace(o, solver=replace(o.solver, virtual_cameras=virtual_cameras, refine=refine))
+    m, d, cover = pipeline.make_cover(g, o)
+    avg = pipeline.run_averaging(inputs, cover, o)
+    models = pipeline.run_recovery(inputs, avg, o)
+    t = {k: 0.01 for k in ("features", "matching", "cover", "averaging", "recovery", "bundle_adjustment", "total")}
+    return pipeline.Result(inputs, m, d, cover, avg, models, models, t, o)

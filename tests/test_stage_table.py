@@ -30,7 +30,9 @@ def test_stages_report_in_table_order_and_a_rerun_reuses_the_unchanged_ones(inpu
     assert all(finished[s].seconds == first.timings[s] for s in finished)
     assert "triplets kept" in finished["cover"].summary and finished["bundle_adjustment"].summary == "off"
 
-    o2 = replace(o, seed=3)
+    # auto samples matches to pick the method, so its seed is the cover's; a given method's is averaging's
+    assert pipeline.first_stage_to_run(first, inputs.path, inputs.path, replace(o, seed=3)) == "cover"
+    o2 = replace(o, solver=replace(o.solver, max_triplet_matches=200))
     assert pipeline.first_stage_to_run(first, inputs.path, inputs.path, o2) == "averaging"
     events.clear()
     second = pipeline.run(inputs.path, o2, previous=first, start="averaging", on_stage=events.append)

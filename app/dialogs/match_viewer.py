@@ -12,7 +12,9 @@ from PySide6.QtCore import Qt
 from PySide6.QtGui import QBrush, QColor, QPen
 from PySide6.QtWidgets import QCheckBox, QDialog, QHBoxLayout, QLabel, QPushButton, QSlider, QVBoxLayout
 
-from .. import inspect_data, style
+from core import explain
+
+from .. import style
 from ..icons import qicon
 from ..screen import fit_to_screen
 from .image_canvas import ImageCanvas, image_path, load_image
@@ -60,8 +62,8 @@ class MatchViewer(QDialog):
         self.result, self.pair = result, int(p)
         g = result.inputs.graph
         i, j = map(int, g.pairs[p])
-        self.xi, self.xj, self.oi, self.oj = inspect_data.pair_matches(g, p)
-        info = inspect_data.pair_info(result, p)
+        self.xi, self.xj, self.oi, self.oj = explain.pair_matches(g, p)
+        info = explain.pair_record(result, p)
         self.setWindowTitle(f"Matches: {g.names[i]} — {g.names[j]}")
         imgs = [load_image(image_path(result, i)), load_image(image_path(result, j))]
         self.canvas.set_images(imgs, g.sizes[[i, j]], [g.names[i], g.names[j]])

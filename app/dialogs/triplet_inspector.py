@@ -23,9 +23,10 @@ from PySide6.QtGui import QBrush, QColor, QFont, QPainter, QPainterPath, QPen, Q
 from PySide6.QtWidgets import (QCheckBox, QDialog, QGraphicsItem, QHBoxLayout, QLabel, QPushButton, QSplitter, QTextBrowser,
                                QVBoxLayout, QWidget)
 
+from core import explain
 from core.methods import METHODS
 
-from .. import inspect_data, style
+from .. import style
 from ..icons import qicon
 from ..screen import fit_to_screen
 from ..views.graph_view import short_name
@@ -88,7 +89,7 @@ class MeasureGauge(QWidget):
 
 
 class WithoutVirtualCameras(QThread):
-    """`inspect_data.models_without_virtual_cameras(result)` off the GUI thread; `done(result, models or error)`."""
+    """`explain.models_without_virtual_cameras(result)` off the GUI thread; `done(result, models or error)`."""
 
     done = Signal(object, object)
 
@@ -98,7 +99,7 @@ class WithoutVirtualCameras(QThread):
 
     def run(self):
         try:
-            out = inspect_data.models_without_virtual_cameras(self.result, cancel=self.isInterruptionRequested)
+            out = explain.models_without_virtual_cameras(self.result, cancel=self.isInterruptionRequested)
         except Exception as e:  # the run cannot be redone without them: said in the text
             out = e
         if not self.isInterruptionRequested():  # a stopped run is no answer
@@ -186,7 +187,7 @@ class TripletInspector(QDialog):
         lay.addLayout(chips)
         lay.addWidget(split, 1)
         self.result = None
-        self.info: inspect_data.TripletInfo | None = None
+        self.info: explain.TripletRecord | None = None
         self._overlay = []
         self.drawn = {}
         for k, lab in enumerate(self.camera_labels):
@@ -195,7 +196,7 @@ class TripletInspector(QDialog):
     # ------------------------------------------------------------------
     def show_triplet(self, result, k: int) -> None:
         self.result = result
-        info = self.info = inspect_data.triplet_info(result, int(k))
+        info = self.info = explain.triplet_record(result, int(k))
         g = result.inputs.graph
         a, b, c = info.cameras
         self.setWindowTitle(f"Triplet {k}: {', '.join(info.names)}")
@@ -249,7 +250,7 @@ class TripletInspector(QDialog):
             self.camera_selected.emit(int(self.info.cameras[k]))
 
     # ------------------------------------------------------------------
-    def _html(self, t: inspect_data.TripletInfo) -> str:
+    def _html(self, t: explain.TripletRecord) -> str:
         r = self.result
         method = METHODS[r.cover.method]
         pill_c = style.ROLE["collinear"] if t.collinear else style.ROLE["normal"]
@@ -335,7 +336,7 @@ class TripletInspector(QDialog):
         self._stop_worker()
         super().closeEvent(e)
 
-    def _virtual_effect_html(self, t: inspect_data.TripletInfo) -> str:
+    def _virtual_effect_html(self, t: explain.TripletRecord) -> str:
         """The triplet's cameras with its virtual camera and without: did the virtual cameras matter here?"""
         if t.virtual is None:
             return ""
@@ -345,7 +346,7 @@ class TripletInspector(QDialog):
         out = self._without[1]
         if isinstance(out, Exception):
             return head + f"without virtual cameras the run fails: {html.escape(str(out))}</p>"
-        e = inspect_data.virtual_effect(self.result, t, out)
+        e = explain.virtual_effect(self.result, t, out)
         if e is None:
             return head + "without virtual cameras these three cameras are not in one model.</p>"
         rows = [f"reprojection error in these three images: {e.reprojection_px[0]:.3f} px with, "
@@ -363,9 +364,9 @@ class TripletInspector(QDialog):
         return (head + "this run against the same run without virtual cameras, both before BA:<br>"
                 + "<br>".join(rows) + "</p>" + why)
 
-    def _line_scale_html(self, t: inspect_data.TripletInfo) -> str:
+    def _line_scale_html(self, t: explain.TripletRecord) -> str:
         """Where c sits on the line, from all matches, from the virtual camera's one match, and in the model."""
-        ls = inspect_data.line_scale(self.result, t)
+        ls = explain.line_scale(self.result, t)
         if ls is None:
             return ""
         a, b, c = (short_name(n) for n in t.names)
@@ -421,7 +422,7 @@ class TripletInspector(QDialog):
                     self.drawn["lines"] += 1
             if self.show_epipoles.isChecked():
                 for q in range(2):
-                    xy, finite = inspect_data.epipole_pixels(t.epipoles[k, q])
+                    xy, finite = explain.epipole_pixels(t.epipoles[k, q])
                     other = names[t.others[k][q]]
                     self._draw_epipole(k, xy, finite, w, h, rect, cols[q], f"e({other})", font, q)
                     self.drawn["epipoles"] += 1

@@ -17,9 +17,10 @@ import numpy as np
 from PySide6.QtCore import Signal
 from PySide6.QtWidgets import QComboBox, QPushButton, QToolButton, QVBoxLayout, QWidget
 
+from core import explain
 from core.methods import METHODS
 
-from .. import inspect_data, layout, style
+from .. import layout, style
 from ..icons import qicon
 from .canvas import EdgeItem, GraphCanvas, NodeItem, to_scene
 from .graph_view import short_name
@@ -68,7 +69,7 @@ class CoverView(QWidget):
     # ------------------------------------------------------------------
     def set_result(self, result) -> None:
         self.result = result
-        self._adjacency = np.zeros((0, 2), int) if result is None else inspect_data.triplet_adjacency(result.cover.triplets)
+        self._adjacency = np.zeros((0, 2), int) if result is None else explain.cover_edges(result)
         if result is not None:
             seq = result.options.frontend.pairing == "sequential" or METHODS[result.cover.method].rank4
             self.layout_mode.blockSignals(True)
@@ -149,8 +150,8 @@ class CoverView(QWidget):
                          alpha=200 if both else 70, hoverable=False)
             sc.addItem(e)
             self.edges.append(e)
-        vmap = inspect_data.virtual_of_triplet(r)
-        res = inspect_data.triplet_averaging_residuals(r)
+        vmap = explain.virtual_of_triplet(r)
+        res = explain.triplet_averaging_residuals(r)
         labels = len(idx) <= LABEL_LIMIT
         for k in idx:
             role = self.node_role(k)

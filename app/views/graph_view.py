@@ -9,11 +9,15 @@ is a reconstruction, by the cameras' positions seen from above.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from PySide6.QtCore import Signal
 from PySide6.QtWidgets import QComboBox, QToolButton, QVBoxLayout, QWidget
 
-from .. import inspect_data, layout, style
+from core import explain
+
+from .. import layout, style
 from ..icons import qicon
 from .canvas import SCENE_SIZE, EdgeItem, GraphCanvas, NodeItem, to_scene
 from .panel import ViewPanel, legend_label
@@ -27,6 +31,14 @@ def short_name(name: str) -> str:
     if stem.isdigit():
         return stem.lstrip("0") or "0"
     return stem if len(stem) <= 10 else "…" + stem[-9:]
+
+
+def pair_tooltip(p: explain.PairRecord) -> str:
+    put = f" of {p.n_putative} putative matches" if p.n_putative is not None else ""
+    res = ("not averaged (no triplet of the cover uses this pair)" if math.isnan(p.residual)
+           else f"{p.residual:.4f} (‖Y − F̂‖ of unit tensors, after averaging)")
+    return (f"<b>{p.names[0]} — {p.names[1]}</b><br>{p.n_inliers} inliers{put}<br>"
+            f"tensor residual: {res}<br><i>click to view the matches</i>")
 
 
 class GraphView(QWidget):
@@ -120,14 +132,14 @@ class GraphView(QWidget):
 
     @staticmethod
     def _plan(result, n) -> np.ndarray | None:
-        model_of = inspect_data.model_index_of_cameras(result)
+        model_of = explain.model_index_of_cameras(result)
         if (model_of >= 0).sum() < 2:
             return None
         pos = np.zeros((n, 2))
         x0 = 0.0
         for k, m in enumerate(result.models):
             ids = np.flatnonzero(model_of == k)
-            C = inspect_data.centres(m)[ids]
+            C = explain.centres(m)[ids]
             up = None
             if m.R is not None:
                 up = -np.nanmean(np.asarray(m.R)[ids][:, 1, :], axis=0)
@@ -151,8 +163,8 @@ class GraphView(QWidget):
         g = r.inputs.graph
         n = g.n_images
         self.positions = pos = self._compute_layout(g)
-        roles = inspect_data.camera_roles(r)
-        res = inspect_data.pair_residuals(r)
+        roles = explain.camera_roles(r)
+        res = explain.pair_residuals(r)
         inl = g.n_inliers.astype(float)
         if len(inl):
             lo, hi = np.log(max(inl.min(), 1)), np.log(max(inl.max(), 1))
@@ -164,7 +176,7 @@ class GraphView(QWidget):
         vertical = mode == "sequence" and self._vertical()
         self._orientation = vertical
         for p, (i, j) in enumerate(g.pairs):
-            info = inspect_data.pair_info(r, p, res)
+            info = explain.pair_record(r, p, res)
             a, b = to_scene(pos[i]), to_scene(pos[j])
             chord = float(np.hypot(*(pos[j] - pos[i]))) * SCENE_SIZE
             # sequences: arcs on one side, higher for frames further apart; plans: a gentle bend, so edges
@@ -172,11 +184,11 @@ class GraphView(QWidget):
             bend = {"sequence": 0.42, "positions": 0.22}.get(mode, 0.0) * chord
             # (a positive bend is to the left of i -> j: above a left-to-right sequence, right of a downward one)
             e = EdgeItem(p, a, b, style.edge_color(t[p]), 1.0 + 4.0 * t[p],
-                         alpha=150 + int(105 * t[p]), tooltip=info.tooltip(), bend=bend)
+                         alpha=150 + int(105 * t[p]), tooltip=pair_tooltip(info), bend=bend)
             sc.addItem(e)
             self.edges[p] = e
         degree = np.bincount(g.pairs.ravel(), minlength=n) if len(g.pairs) else np.zeros(n, int)
-        reg = inspect_data.registered(r)
+        reg = explain.registered(r)
         for i in range(n):
             role = roles[i]
             tip = (f"<b>{g.names[i]}</b><br>{len(g.keypoints[i]):,} keypoints, {degree[i]} verified pairs<br>"

@@ -30,3 +30,25 @@ def triplet_adjacency(triplets: np.ndarray, n: int) -> tuple[np.ndarray, np.ndar
     v = np.concatenate([chain_v, star_v])
     e = np.unique(np.sort(np.stack([u, v], 1), axis=1), axis=0) if len(u) else np.zeros((0, 2), int)
     return e[:, 0], e[:, 1]
+
+
+def triplets_sharing_a_pair(triplets: np.ndarray) -> np.ndarray:
+    """(E, 2) every pair u < v of triplets that share two cameras: the full neighbour relation.
+
+    What a view draws and highlights. `triplet_adjacency` keeps O(k) of the
+    k(k-1)/2 edges of a pair in k triplets, which is all a walk needs.
+    """
+    t = np.sort(np.asarray(triplets, int).reshape(-1, 3), axis=1)
+    if len(t) < 2:
+        return np.zeros((0, 2), int)
+    n = int(t.max()) + 1
+    keys = np.concatenate([t[:, 0] * n + t[:, 1], t[:, 0] * n + t[:, 2], t[:, 1] * n + t[:, 2]])
+    owner = np.tile(np.arange(len(t)), 3)
+    order = np.lexsort((owner, keys))
+    k, o = keys[order], owner[order]
+    group_end = np.searchsorted(k, k, side="right")
+    later = group_end - np.arange(len(k)) - 1  # members after each one in its group
+    u = np.repeat(np.arange(len(k)), later)
+    v = u + 1 + np.arange(len(u)) - np.repeat(np.cumsum(later) - later, later)
+    e = np.stack([o[u], o[v]], 1)
+    return np.unique(np.sort(e, axis=1), axis=0) if len(e) else np.zeros((0, 2), int)

@@ -4,18 +4,16 @@ off-screen 3D scene), and the settings panel's contract with core's defaults.
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from app import inspect_data, layout, project, scene_build
+from app import layout, project, scene_build
 from app.options_io import options_from_dict, options_to_dict
-from app_helpers import synthetic_result
 from core.pipeline import PipelineOptions, first_stage_to_run
-from tests.helpers import assert_same_tree
+from tests.helpers import assert_same_tree, synthetic_result
 
 
 @pytest.fixture(scope="module")
@@ -31,42 +29,6 @@ def test_spring_layout_is_deterministic_and_finite():
     assert np.ptp(a, axis=0).max() == pytest.approx(1.0)
     d = np.linalg.norm(a[:, None] - a[None], axis=2)[np.triu_indices(4, 1)]
     assert d.min() > 0.05  # nodes do not collapse
-
-
-def test_line_scale_of_collinear_triplets_follows_the_scene(mixed):
-    """The position of c along its triplet's line, from the matches and in the model, against the scene's truth."""
-    from core.synthetic import SceneOptions, make_scene
-
-    scene = make_scene(SceneOptions(layout="mixed", n_cameras=8, n_points=480, seed=1))  # as synthetic_result("mixed")
-    ks = np.flatnonzero(mixed.cover.kept & mixed.cover.collinear)
-    assert len(ks) >= 3
-    for k in ks:
-        info = inspect_data.triplet_info(mixed, int(k))
-        ls = inspect_data.line_scale(mixed, info)
-        a, b, c = info.cameras
-        truth = np.linalg.norm(scene.C[c] - scene.C[b]) / np.linalg.norm(scene.C[b] - scene.C[a])
-        assert ls.n_matches > 100 and ls.model_stage == "before BA"
-        assert abs(ls.from_matches / truth - 1) < 0.02  # 0.3 px noise: measured within 0.5 %
-        assert abs(ls.in_model / truth - 1) < 0.02  # measured within 0.5 %
-        assert abs(ls.from_match / truth - 1) < 0.3  # one match: measured up to 14 % off
-
-
-def test_what_the_virtual_cameras_changed_shows_where_they_matter():
-    """Issue 14 item 5: on the paper's chain they move a collinear triplet's cameras; where the centres are
-    re-solved from all tracks they change (next to) nothing, which the inspector must be able to show."""
-    from app_helpers import synthetic_result
-
-    shifts = {}
-    for refine in ("none", "tracks"):
-        r = synthetic_result("mixed", n=10, refine=refine)
-        without = inspect_data.models_without_virtual_cameras(r)
-        assert r.averaged.virtual is not None and r.averaged.virtual.n > 0
-        effects = [inspect_data.virtual_effect(r, inspect_data.triplet_info(r, int(k)), without)
-                   for k in r.averaged.virtual.anchor]
-        effects = [e for e in effects if e is not None]
-        assert effects and all(e.ratio is not None and np.isfinite(e.reprojection_px).all() for e in effects)
-        shifts[refine] = max(e.centre_shift for e in effects)
-    assert shifts["tracks"] < 1e-4 < shifts["none"], shifts
 
 
 def test_sequence_layout_of_triplets_is_one_to_one():
@@ -174,35 +136,6 @@ def test_session_folder_is_per_input(tmp_path, monkeypatch):
     assert a != b and a.parent == tmp_path and a == project.session_folder(tmp_path / "a")
 
 
-def test_view_data(mixed):
-    r = mixed
-    roles = inspect_data.camera_roles(r)
-    assert set(roles) <= {"normal", "collinear", "unregistered"} and "collinear" in roles
-    res = inspect_data.pair_residuals(r)
-    used = inspect_data.averaged_pairs(r)
-    assert np.all(np.isfinite(res[used])) and np.all(np.isnan(res[~used]))
-    assert np.all(res[used] < 0.5)
-    adj = inspect_data.triplet_adjacency(r.cover.triplets)
-    t = r.cover.triplets
-    for a, b in adj:
-        assert len(set(t[a]) & set(t[b])) == 2
-    k = int(np.flatnonzero(r.cover.kept & r.cover.collinear)[0])
-    info = inspect_data.triplet_info(r, k)
-    assert info.collinear and info.angle_deg < info.angle_threshold_deg
-    assert info.virtual is not None and info.match is not None and info.match_is_virtual
-    assert info.virtual_centre is not None and np.all(np.isfinite(info.virtual_centre))
-    # the chosen match satisfies the epipolar lines drawn through it (to pixel noise)
-    for img in range(3):
-        x = np.r_[info.match[img], 1.0]
-        for q in range(2):
-            l = info.epipolar_lines[img, q]
-            assert abs(l @ x) / np.hypot(l[0], l[1]) < 5.0
-    assert inspect_data.line_scale(r, inspect_data.triplet_info(r, int(np.flatnonzero(~r.cover.collinear)[0]))) is None
-    g = inspect_data.triplet_info(r, int(np.flatnonzero(r.cover.kept & ~r.cover.collinear)[0]))
-    assert not g.collinear and g.virtual is None and g.angle_deg >= g.angle_threshold_deg
-    assert math.isfinite(g.averaging_residual)
-
-
 def test_offscreen_scene_png(mixed, tmp_path):
     """The 3D scene renders without any display (pyvista off screen), frusta and virtual cameras included."""
     from PIL import Image
@@ -232,7 +165,7 @@ def test_settings_panel_defaults_tooltips_and_round_trip(themed_app):
         assert w.toolTip().strip(), f"{type(w).__name__} has no tooltip"
     want = replace(d, method="r4", focal=650.0, bundle_adjustment=False, seed=4,
                    frontend=replace(d.frontend, pairing="exhaustive", overlap=4, threads=2),
-                   solver=replace(d.solver, seed=4, cover=replace(d.solver.cover, angle_cos_threshold=0.99,
+                   solver=replace(d.solver, cover=replace(d.solver.cover, angle_cos_threshold=0.99,
                                                                   epipole_threshold=0.05)))
     s.set_options(want)
     assert s.options() == want

@@ -9,7 +9,8 @@ import pytest
 from PySide6.QtCore import Qt
 
 from app import style
-from app_helpers import make_window, pixel_std, synthetic_result, wait_until
+from app_helpers import make_window, pixel_std, wait_until
+from tests.helpers import synthetic_result
 
 pytestmark = pytest.mark.gui
 

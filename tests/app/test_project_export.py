@@ -181,7 +181,7 @@ def test_quitting_with_an_unsaved_result_asks_first(themed_app, sample6, tmp_pat
 
     from PySide6.QtWidgets import QMessageBox
 
-    from app_helpers import synthetic_result
+    from tests.helpers import synthetic_result
 
     w = make_window()
     try:

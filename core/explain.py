@@ -1,9 +1,11 @@
-"""What the views and dialogs show, computed from a `core.pipeline.Result`, without Qt.
+"""What a run decided and why, as plain records: what the views, the triplet inspector and the match viewer show.
 
-The views only draw; everything they display (camera roles, per-pair tensor
-residuals, a triplet's epipoles, its chosen 3-view match and why it was
-kept) comes from here, so it can be tested without a display and stays
-consistent between the graph, the cover, the 3D scene and the inspector.
+The app draws and formats; it never redoes core's decisions. Everything it
+displays about a `pipeline.Result` (camera roles, per-pair and per-triplet
+residuals after averaging, a triplet's epipoles, the 3-view match behind
+its virtual camera, why it was kept or dropped) comes from here, computed
+with the same functions and settings the run used, so the graph, the cover,
+the 3D scene and the inspector agree with each other and with the report.
 """
 
 from __future__ import annotations
@@ -13,12 +15,19 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from core import pipeline
-from core.nview import PairBlocks
-from core.averaging.virtual import choose_matches
-from core.geometry import homogeneous, skew
-from core.graph.collinearity import triplet_epipoles
-from core.tracks import triplet_correspondences
+from . import pipeline
+from .evaluate import align_similarity
+from .geometry import homogeneous, rotation_angle_deg, skew
+from .graph.collinearity import triplet_epipoles
+from .graph.triplet_graph import triplets_sharing_a_pair
+from .nview import PairBlocks
+from .solver import virtual_camera_matches
+from .tracks import triplet_correspondences
+
+__all__ = ["registered", "camera_roles", "model_index_of_cameras", "centres", "virtual_centres", "virtual_of_triplet",
+           "averaged_pairs", "pair_residuals", "PairRecord", "pair_record", "pair_matches", "cover_edges",
+           "triplet_averaging_residuals", "TripletRecord", "triplet_record", "LineScale", "line_scale",
+           "models_without_virtual_cameras", "VirtualEffect", "virtual_effect", "epipole_pixels"]
 
 
 # ---------------------------------------------------------------------------
@@ -26,11 +35,8 @@ from core.tracks import triplet_correspondences
 
 
 def registered(result) -> np.ndarray:
-    n = result.inputs.graph.n_images
-    r = np.zeros(n, bool)
-    for m in result.models:
-        r |= m.registered
-    return r
+    """(n,) whether some model registered each image."""
+    return pipeline.registered_images(result.models, result.inputs.graph.n_images)
 
 
 def camera_roles(result) -> list[str]:
@@ -47,21 +53,22 @@ def camera_roles(result) -> list[str]:
 
 def model_index_of_cameras(result) -> np.ndarray:
     """(n,) index of the model that registered each image, -1 if none."""
-    n = result.inputs.graph.n_images
-    out = -np.ones(n, int)
+    out = -np.ones(result.inputs.graph.n_images, int)
     for k, m in enumerate(result.models):
         out[m.registered & (out < 0)] = k
     return out
 
 
 def centres(model) -> np.ndarray:
-    """(n, 3) camera centres of a model (NaN where unregistered); from P when C is absent."""
+    """(n, 3) camera centres of a model (NaN where unregistered); from P when C is absent (projective)."""
     if model.C is not None:
         return np.asarray(model.C, float)
     C = np.full((model.n_images, 3), np.nan)
-    for i in np.flatnonzero(model.registered):
-        v = np.linalg.svd(model.P[i])[2][-1]
-        C[i] = v[:3] / v[3] if abs(v[3]) > 1e-12 else np.nan
+    ids = np.flatnonzero(model.registered)
+    if len(ids):
+        v = np.linalg.svd(np.asarray(model.P)[ids])[2][:, -1]  # (k, 4) null vectors
+        finite = np.abs(v[:, 3]) > 1e-12
+        C[ids[finite]] = v[finite, :3] / v[finite, 3:]
     return C
 
 
@@ -86,10 +93,6 @@ def virtual_of_triplet(result) -> dict[int, int]:
 # pairs
 
 
-def _unit(b):
-    return b / max(np.linalg.norm(b), 1e-300)
-
-
 def averaged_pairs(result) -> np.ndarray:
     """(P,) bool: pairs of the viewing graph that some averaged triplet uses."""
     g = result.inputs.graph
@@ -106,6 +109,10 @@ def averaged_pairs(result) -> np.ndarray:
     return used
 
 
+def _unit(b: np.ndarray) -> np.ndarray:
+    return b / np.maximum(np.linalg.norm(b, axis=(-2, -1), keepdims=True), 1e-300)
+
+
 def pair_residuals(result) -> np.ndarray:
     """(P,) tensor residual of each pair after averaging: min over sign of ||Y/|Y| -+ F/|F|||.
 
@@ -119,15 +126,16 @@ def pair_residuals(result) -> np.ndarray:
         return out
     idx_m = a.measured.index(g.pairs[:, 0], g.pairs[:, 1])
     idx_y = a.result.Y.index(g.pairs[:, 0], g.pairs[:, 1])
-    for p in np.flatnonzero(used & (idx_m >= 0) & (idx_y >= 0)):
-        F = _unit(a.measured.blocks[idx_m[p]])
-        Y = _unit(a.result.Y.blocks[idx_y[p]])
-        out[p] = min(np.linalg.norm(Y - F), np.linalg.norm(Y + F))
+    p = np.flatnonzero(used & (idx_m >= 0) & (idx_y >= 0))
+    F, Y = _unit(a.measured.blocks[idx_m[p]]), _unit(a.result.Y.blocks[idx_y[p]])
+    out[p] = np.minimum(np.linalg.norm(Y - F, axis=(1, 2)), np.linalg.norm(Y + F, axis=(1, 2)))
     return out
 
 
 @dataclass
-class PairInfo:
+class PairRecord:
+    """One verified pair: its images, its matches, and how far averaging moved its tensor."""
+
     pair: int
     i: int
     j: int
@@ -136,20 +144,13 @@ class PairInfo:
     n_putative: int | None
     residual: float  # NaN: not averaged
 
-    def tooltip(self) -> str:
-        put = f" of {self.n_putative} putative matches" if self.n_putative is not None else ""
-        res = ("not averaged (no triplet of the cover uses this pair)" if math.isnan(self.residual)
-               else f"{self.residual:.4f} (‖Y − F̂‖ of unit tensors, after averaging)")
-        return (f"<b>{self.names[0]} — {self.names[1]}</b><br>{self.n_inliers} inliers{put}<br>"
-                f"tensor residual: {res}<br><i>click to view the matches</i>")
 
-
-def pair_info(result, p: int, residuals: np.ndarray | None = None) -> PairInfo:
+def pair_record(result, p: int, residuals: np.ndarray | None = None) -> PairRecord:
     g = result.inputs.graph
     i, j = map(int, g.pairs[p])
     res = pair_residuals(result) if residuals is None else residuals
     put = None if g.putative is None else int(len(g.putative[p]))
-    return PairInfo(p, i, j, (g.names[i], g.names[j]), int(len(g.inliers[p])), put, float(res[p]))
+    return PairRecord(p, i, j, (g.names[i], g.names[j]), int(len(g.inliers[p])), put, float(res[p]))
 
 
 def pair_matches(graph, p: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -169,6 +170,11 @@ def pair_matches(graph, p: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
 # triplets
 
 
+def cover_edges(result) -> np.ndarray:
+    """(E, 2) pairs of cover triplets that share two cameras: the edges of the cover graph, drawn in full."""
+    return triplets_sharing_a_pair(result.cover.triplets)
+
+
 def triplet_averaging_residuals(result) -> np.ndarray:
     """(m,) ||Y_k - F_hat_k|| / ||F_hat_k|| after averaging, per cover triplet; NaN if not averaged."""
     c, a = result.cover, result.averaged
@@ -178,8 +184,7 @@ def triplet_averaging_residuals(result) -> np.ndarray:
         return out
     n = max(int(a.triplets.max()), int(c.triplets.max())) + 1
     key = lambda t: (t[:, 0].astype(np.int64) * n + t[:, 1]) * n + t[:, 2]  # noqa: E731
-    at = np.sort(a.triplets, axis=1)
-    ka, kc = key(at), key(np.sort(c.triplets, axis=1))
+    ka, kc = key(np.sort(a.triplets, axis=1)), key(np.sort(c.triplets, axis=1))
     order = np.argsort(ka)
     pos = np.minimum(np.searchsorted(ka[order], kc), len(ka) - 1)
     hit = ka[order][pos] == kc
@@ -188,7 +193,7 @@ def triplet_averaging_residuals(result) -> np.ndarray:
 
 
 @dataclass
-class TripletInfo:
+class TripletRecord:
     """Everything the triplet inspector shows about cover triplet k."""
 
     index: int
@@ -197,7 +202,7 @@ class TripletInfo:
     sizes: np.ndarray  # (3, 2)
     kept: bool
     collinear: bool
-    reason: str
+    reason: str  # the cover's own words for why it was kept, dropped or pruned
     source: str
     calibrated: bool
     angle_cos: float
@@ -214,7 +219,7 @@ class TripletInfo:
     n_matches: int  # 3-view matches (tracks seen in all three images)
     match: np.ndarray | None  # (3, 2) the chosen 3-view correspondence, pixels
     match_track: int | None
-    match_is_virtual: bool  # the match that defines the virtual camera (else: best by the same rule)
+    match_is_virtual: bool  # the match that defines the virtual camera (else: the one VC's rule would choose)
     epipoles: np.ndarray  # (3 images, 2 others, 3) homogeneous pixel epipoles
     others: tuple  # per image, the two other camera positions (0, 1, 2) whose epipoles these are
     epipolar_lines: np.ndarray | None  # (3 images, 2 others, 3) lines through the match, from the other views
@@ -235,47 +240,45 @@ class TripletInfo:
         return "kept, virtual camera" if self.virtual is not None else "kept"
 
 
-def triplet_info(result, k: int, sample: int = 150) -> TripletInfo:
+def _chosen_match(result, tri: np.ndarray, v: int | None) -> tuple[np.ndarray | None, int | None]:
+    """The 3-view match of triplet `tri` behind virtual camera v, else the one VC's rule would choose."""
+    tracks = result.inputs.tracks
+    if v is not None:
+        o = result.averaged.virtual.obs[v]
+        return tracks.xy[o], int(tracks.track[o[0]])
+    _, obs, best = virtual_camera_matches(result.inputs.graph, tracks, tri[None], result.options.solver,
+                                          result.options.seed)
+    if best[0] < 0:
+        return None, None
+    o = obs[best[0]]
+    return tracks.xy[o], int(tracks.track[o[0]])
+
+
+def _epipolar_lines(F: np.ndarray, tp: np.ndarray, match: np.ndarray) -> np.ndarray:
+    Fab, Fac, Fbc = F[tp[0]], F[tp[1]], F[tp[2]]
+    xa, xb, xc = (np.r_[m, 1.0] for m in match)
+    return np.array([
+        [Fab @ xb, Fac @ xc],  # image a: from b, from c
+        [Fab.T @ xa, Fbc @ xc],  # image b: from a, from c
+        [Fac.T @ xa, Fbc.T @ xb],  # image c: from a, from b
+    ])
+
+
+def triplet_record(result, k: int, sample: int = 150) -> TripletRecord:
     g = result.inputs.graph
     c = result.cover
     tracks = result.inputs.tracks
     tri = np.sort(c.triplets[k]).astype(int)
     a, b, cc = map(int, tri)
-    pb = PairBlocks(g.n_images, g.pairs, g.F)
-    tp = pb.triplet_pair_index(tri[None])
+    tp = PairBlocks(g.n_images, g.pairs, g.F).triplet_pair_index(tri[None])
     e = triplet_epipoles(g.F, tp)[0]  # (3, 2, 3)
-    others = ((1, 2), (0, 2), (0, 1))
-    owner, obs = triplet_correspondences(tracks, tri[None], max_per_triplet=0, seed=result.options.solver.seed)
-    n_matches = int(len(owner))
-    vmap = virtual_of_triplet(result)
-    v = vmap.get(int(k))
-    match = track = None
-    is_virtual = False
-    if v is not None:
-        o = result.averaged.virtual.obs[v]
-        match = tracks.xy[o]
-        track = int(tracks.track[o[0]])
-        is_virtual = True
-    elif n_matches:
-        xs = np.stack([tracks.xy[obs[:, q]] for q in range(3)], 1)
-        best = choose_matches(owner, xs, g.F, tp, e[None], g.sizes[tri][None], 1)[0]
-        if best >= 0:
-            match = xs[best]
-            track = int(tracks.track[obs[best, 0]])
+    _, obs = triplet_correspondences(tracks, tri[None], max_per_triplet=0)
+    v = virtual_of_triplet(result).get(int(k))
+    match, track = _chosen_match(result, tri, v)
     sample_xs = np.zeros((0, 3, 2))
-    if n_matches:
-        rng = np.random.default_rng(0)
-        pick = rng.choice(n_matches, min(sample, n_matches), replace=False)
+    if len(obs):
+        pick = np.random.default_rng(0).choice(len(obs), min(sample, len(obs)), replace=False)
         sample_xs = np.stack([tracks.xy[obs[pick, q]] for q in range(3)], 1)
-    lines = None
-    if match is not None:
-        Fab, Fac, Fbc = g.F[tp[0, 0]], g.F[tp[0, 1]], g.F[tp[0, 2]]
-        xa, xb, xc = (np.r_[m, 1.0] for m in match)
-        lines = np.array([
-            [Fab @ xb, Fac @ xc],  # image a: from b, from c
-            [Fab.T @ xa, Fbc @ xc],  # image b: from a, from c
-            [Fac.T @ xa, Fbc.T @ xb],  # image c: from a, from b
-        ])
     vnode = vcentre = None
     if v is not None:
         vnode = g.n_images + v
@@ -285,7 +288,7 @@ def triplet_info(result, k: int, sample: int = 150) -> TripletInfo:
             if len(hit):
                 vcentre = C[hit[0]]
     opts = c.options
-    return TripletInfo(
+    return TripletRecord(
         index=int(k), cameras=(a, b, cc), names=(g.names[a], g.names[b], g.names[cc]), sizes=g.sizes[tri],
         kept=bool(c.kept[k]), collinear=bool(c.collinear[k]), reason=c.reason[k] if k < len(c.reason) else "",
         source=c.source[k] if k < len(c.source) else "", calibrated=bool(g.calibrated),
@@ -294,9 +297,9 @@ def triplet_info(result, k: int, sample: int = 150) -> TripletInfo:
         error=float(c.error[k]), max_error=float(opts.max_error),
         bad_error_factor=float(getattr(opts, "bad_error_factor", 0.0)),
         averaging_residual=float(triplet_averaging_residuals(result)[k]),
-        virtual=v, virtual_node=vnode, virtual_centre=vcentre, n_matches=n_matches, match=match,
-        match_track=track, match_is_virtual=is_virtual, epipoles=e, others=others, epipolar_lines=lines,
-        matches=sample_xs)
+        virtual=v, virtual_node=vnode, virtual_centre=vcentre, n_matches=int(len(obs)), match=match,
+        match_track=track, match_is_virtual=v is not None, epipoles=e, others=((1, 2), (0, 2), (0, 1)),
+        epipolar_lines=None if match is None else _epipolar_lines(g.F, tp[0], match), matches=sample_xs)
 
 
 @dataclass
@@ -343,11 +346,11 @@ def baseline_ratio(model, a: int, b: int, c: int) -> float:
     return float(np.linalg.norm(model.C[c] - model.C[b]) / max(np.linalg.norm(model.C[b] - model.C[a]), 1e-300))
 
 
-def line_scale(result, info: TripletInfo) -> LineScale | None:
+def line_scale(result, record: TripletRecord) -> LineScale | None:
     """LineScale of a collinear triplet in its metric model (before BA if metric, else after); None if not placed."""
-    if not info.collinear or info.match is None:
+    if not record.collinear or record.match is None:
         return None
-    a, b, c = info.cameras
+    a, b, c = record.cameras
     for stage, models in (("before BA", result.models_before_ba), ("after BA", result.models)):
         model = next((m for m in models if m.metric and m.C is not None and m.registered[[a, b, c]].all()), None)
         if model is not None:
@@ -355,16 +358,15 @@ def line_scale(result, info: TripletInfo) -> LineScale | None:
     else:
         return None
     tracks = result.inputs.tracks
-    owner, obs = triplet_correspondences(tracks, np.array([[a, b, c]]), max_per_triplet=0, seed=result.options.solver.seed)
+    _, obs = triplet_correspondences(tracks, np.array([[a, b, c]]), max_per_triplet=0)
     xs = np.stack([tracks.xy[obs[:, q]] for q in range(3)], 1)
     num, den = _ratios_along_line(model, a, b, c, xs)
     ok = np.isfinite(num) & (den > 0)
     if not ok.any():
         return None
     q1, med, q3 = np.percentile(num[ok] / den[ok], [25, 50, 75])
-    n1, d1 = _ratios_along_line(model, a, b, c, info.match[None])
-    in_model = baseline_ratio(model, a, b, c)
-    return LineScale(float(med), float(0.5 * (q3 - q1)), float(n1[0] / d1[0]), in_model,
+    n1, d1 = _ratios_along_line(model, a, b, c, record.match[None])
+    return LineScale(float(med), float(0.5 * (q3 - q1)), float(n1[0] / d1[0]), baseline_ratio(model, a, b, c),
                      int(ok.sum()), stage)
 
 
@@ -403,12 +405,9 @@ def _triplet_reprojection(model, cams: np.ndarray) -> float:
     return float(np.mean(e[seen])) if seen.any() else float("nan")
 
 
-def virtual_effect(result, info: TripletInfo, without: list) -> VirtualEffect | None:
-    """VirtualEffect of triplet `info` between the run's models before BA and `without`; None if either lacks it."""
-    from core.evaluate import align_similarity
-    from core.geometry import rotation_angle_deg
-
-    cams = np.array(info.cameras)
+def virtual_effect(result, record: TripletRecord, without: list) -> VirtualEffect | None:
+    """VirtualEffect of a triplet between the run's models before BA and `without`; None if either lacks it."""
+    cams = np.array(record.cameras)
     pick = lambda models: next((m for m in models if m.registered[cams].all()), None)  # noqa: E731
     w, wo = pick(result.models_before_ba), pick(without)
     if w is None or wo is None:
@@ -427,32 +426,8 @@ def virtual_effect(result, info: TripletInfo, without: list) -> VirtualEffect | 
     return effect
 
 
-def triplet_adjacency(triplets: np.ndarray) -> np.ndarray:
-    """(E, 2) pairs of triplet indices that share two cameras (the edges of the cover graph)."""
-    t = np.sort(np.asarray(triplets, int).reshape(-1, 3), axis=1)
-    if len(t) < 2:
-        return np.zeros((0, 2), int)
-    n = int(t.max()) + 1
-    keys, owners = [], []
-    for u, w in ((0, 1), (0, 2), (1, 2)):
-        keys.append(t[:, u].astype(np.int64) * n + t[:, w])
-        owners.append(np.arange(len(t)))
-    key, own = np.concatenate(keys), np.concatenate(owners)
-    order = np.argsort(key, kind="stable")
-    key, own = key[order], own[order]
-    edges = set()
-    start = 0
-    for end in list(np.flatnonzero(np.diff(key)) + 1) + [len(key)]:
-        grp = own[start:end]
-        for x in range(len(grp)):
-            for y in range(x + 1, len(grp)):
-                edges.add((min(grp[x], grp[y]), max(grp[x], grp[y])))
-        start = end
-    return np.array(sorted(edges), int).reshape(-1, 2)
-
-
 def epipole_pixels(e: np.ndarray) -> tuple[np.ndarray, bool]:
-    """Pixel position of a homogeneous epipole, and whether it is finite (not at infinity)."""
+    """Pixel position of a homogeneous epipole, and whether it is finite (else its direction at infinity)."""
     w = e[2]
     if abs(w) < 1e-9 * max(np.linalg.norm(e), 1e-300):
         return e[:2] / max(np.linalg.norm(e[:2]), 1e-300), False
