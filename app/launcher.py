@@ -26,7 +26,7 @@ from PySide6.QtWidgets import QApplication
 
 from core.errors import EXIT_CANCELLED, EXIT_INPUT, EXIT_INTERNAL, EXIT_OK, EXIT_RECONSTRUCTION, InputError
 from core.methods import CHOICES as METHOD_CHOICES
-from core.pipeline import PipelineOptions
+from core.pipeline import Intrinsics, PipelineOptions
 from core.solver import VIRTUAL_CAMERAS
 
 from . import style
@@ -82,12 +82,9 @@ def _apply_cli_settings(window: MainWindow, a) -> None:
         o = replace(o, method=a.method)
     if a.virtual_cameras:
         o = replace(o, solver=replace(o.solver, virtual_cameras=a.virtual_cameras))
-    if a.calibration:
-        o = replace(o, calibration=str(Path(a.calibration).resolve()), focal=None, uncalibrated=False)
-    elif a.focal:
-        o = replace(o, calibration=None, focal=a.focal, uncalibrated=False)
-    elif a.uncalibrated:
-        o = replace(o, calibration=None, focal=None, uncalibrated=True)
+    if a.calibration is not None or a.focal is not None or a.uncalibrated:
+        o = replace(o, intrinsics=Intrinsics.from_flags(a.calibration and str(Path(a.calibration).resolve()),
+                                                        a.focal, a.uncalibrated))
     if a.no_ba:
         o = replace(o, bundle_adjustment=False)
     if a.seed is not None:
@@ -183,7 +180,11 @@ def launch(argv: list[str] | None = None) -> int:
     if a.path:
         if not w.open_path(a.path) and headless:
             return EXIT_INPUT
-    _apply_cli_settings(w, a)
+    try:
+        _apply_cli_settings(w, a)
+    except InputError as e:  # --focal 0
+        print(f"linea: {e}", file=sys.stderr)
+        return EXIT_INPUT
     code = {"value": EXIT_OK}
 
     def finish(outcome: str):

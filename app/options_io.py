@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from core.pipeline import PipelineOptions
+from core.pipeline import Intrinsics, PipelineOptions
 
 
 def options_to_dict(options: Any) -> dict:
@@ -32,8 +32,25 @@ def options_to_dict(options: Any) -> dict:
 RETIRED = {"solver.method", "solver.seed"}
 
 
+def _one_intrinsics(data: dict) -> dict:
+    """Settings saved before the intrinsics were one value carried three exclusive keys."""
+    old = {k: data[k] for k in ("calibration", "focal", "uncalibrated") if k in data}
+    if not old:
+        return data
+    data = {k: v for k, v in data.items() if k not in old}
+    if "intrinsics" not in data:
+        i = Intrinsics.from_flags(old.get("calibration"), old.get("focal"), bool(old.get("uncalibrated")))
+        data["intrinsics"] = options_to_dict(i)
+    return data
+
+
 def options_from_dict(data: dict, cls=PipelineOptions, unknown: list[str] | None = None, prefix: str = ""):
-    """Rebuild `cls` from `data`; keys `cls` does not know are appended to `unknown`."""
+    """Rebuild `cls` from `data`; keys `cls` does not know are appended to `unknown`.
+
+    Raises ValueError or `core.errors.InputError` on a value the options refuse.
+    """
+    if cls is PipelineOptions:
+        data = _one_intrinsics(data or {})
     default = cls()
     names = {f.name for f in dataclasses.fields(cls)}
     kwargs = {}

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from core import __version__
+from core.errors import LineaError
 from core.io import archive
 from core.pipeline import CACHE_FILES, RESULT_TYPES, PipelineOptions, Result, cache_path
 
@@ -38,7 +39,7 @@ from .options_io import options_from_dict, options_to_dict
 
 PROJECT_FILE = "linea-project.json"
 RESULT_FILE = "result.npz"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3  # 3: one intrinsics value and one seed in the options
 PICKLED_RESULT = "result.pickle"  # format 1, never unpickled
 RESULT_MAGIC = "linea-result"
 
@@ -139,7 +140,10 @@ def load_project(folder: str | Path) -> Project:
         warnings.append(f"this project was saved by a newer Linea ({meta.get('linea_version')}); "
                         "some settings may be ignored")
     unknown: list[str] = []
-    options = options_from_dict(meta.get("settings") or {}, unknown=unknown)
+    try:
+        options = options_from_dict(meta.get("settings") or {}, unknown=unknown)
+    except (TypeError, ValueError, LineaError) as e:
+        raise ProjectError(f"{meta_path}: unreadable settings ({e})") from None
     if unknown:
         warnings.append("settings this version does not know were ignored: " + ", ".join(unknown))
     input_path = _resolve_input(folder, meta.get("input"))

@@ -22,7 +22,7 @@ from core.frontend.run import FrontendOptions
 from core.graph.cover import CoverOptions
 from core.methods import AUTO
 from core.methods import METHODS as CORE_METHODS
-from core.pipeline import PipelineOptions
+from core.pipeline import CALIBRATION_FILES, Intrinsics, PipelineOptions
 from core.solver import VIRTUAL_CAMERAS
 
 from .views.panel import compact
@@ -32,12 +32,11 @@ METHODS = [(AUTO, "Auto", "Picks R4 when the whole set of cameras is on one line
 CALIBRATIONS = [
     ("file", "From file", "Intrinsics from a file: KITTI calib.txt, a 3×3 K.txt, or COLMAP cameras.txt/.bin."),
     ("focal", "Focal length", "One focal length in pixels for every image; the principal point is the image centre."),
-    ("exif", "EXIF (automatic)", "Focal length from each image's EXIF tags where present; without it the run is "
+    ("auto", "EXIF (automatic)", "Focal length from each image's EXIF tags where present; without it the run is "
      "uncalibrated. Linea says in the log which source it used."),
     ("none", "Uncalibrated", "Ignore any intrinsics: projective reconstruction, then self-calibration to a "
      "metric model (the path no peer offers)."),
 ]
-CALIBRATION_FILES = ("calib.txt", "K.txt", "cameras.txt", "cameras.bin")
 
 
 def _cos_to_deg(c: float) -> float:
@@ -229,13 +228,12 @@ class SettingsPanel(QWidget):
     def options(self) -> PipelineOptions:
         """The options shown, as core's PipelineOptions. Raises InputError on an incomplete form."""
         src = self.calibration_source()
-        calibration = focal = None
         if src == "file":
-            calibration = self.calib_file.text().strip()
-            if not calibration:
+            if not self.calib_file.text().strip():
                 raise InputError("choose a calibration file, or pick another calibration source")
-        elif src == "focal":
-            focal = float(self.focal.value())
+            intrinsics = Intrinsics("file", file=self.calib_file.text().strip())
+        else:
+            intrinsics = Intrinsics(src, focal=float(self.focal.value()) if src == "focal" else None)
         b = self._base
         features = replace(b.frontend.features, backend=self.extractor.currentData())
         frontend = replace(b.frontend, features=features, pairing=self.pairing.currentData(),
@@ -245,8 +243,7 @@ class SettingsPanel(QWidget):
                         epipole_threshold=float(self.epipole.value()), max_error=float(self.max_error.value()))
         seed = int(self.seed.value())
         solver = replace(b.solver, cover=cover, virtual_cameras=self.virtual.currentData())
-        return replace(b, method=self.method.currentData(), calibration=calibration, focal=focal,
-                       uncalibrated=src == "none", frontend=frontend, solver=solver,
+        return replace(b, method=self.method.currentData(), intrinsics=intrinsics, frontend=frontend, solver=solver,
                        bundle_adjustment=self.ba.isChecked(), resection=self.resection.isChecked(), seed=seed)
 
     def set_options(self, o: PipelineOptions) -> None:
@@ -256,16 +253,11 @@ class SettingsPanel(QWidget):
         try:
             self.method.setCurrentIndex(max(self.method.findData(o.method), 0))
             self.virtual.setCurrentIndex(max(self.virtual.findData(o.solver.virtual_cameras), 0))
-            if o.uncalibrated:
-                src = "none"
-            elif o.calibration:
-                src = "file"
-                self.calib_file.setText(str(o.calibration))
-            elif o.focal:
-                src = "focal"
-                self.focal.setValue(float(o.focal))
-            else:
-                src = "exif"
+            if o.intrinsics.source == "file":
+                self.calib_file.setText(str(o.intrinsics.file))
+            elif o.intrinsics.source == "focal":
+                self.focal.setValue(float(o.intrinsics.focal))
+            src = o.intrinsics.source
             self.calibration.setCurrentIndex(self.calibration.findData(src))
             fe = o.frontend
             self.extractor.setCurrentIndex(max(self.extractor.findData(fe.features.backend), 0))
@@ -289,7 +281,7 @@ class SettingsPanel(QWidget):
     def suggest_calibration(self, folder: str | Path) -> Path | None:
         """If the image folder holds a calibration file and none is chosen, use it; returns the file."""
         folder = Path(folder)
-        if not folder.is_dir() or self.calibration_source() != "exif":
+        if not folder.is_dir() or self.calibration_source() != "auto":
             return None
         for name in CALIBRATION_FILES:
             f = folder / name
@@ -311,7 +303,7 @@ class SettingsPanel(QWidget):
         if f is None or self.calibration_source() != "file" or self.calib_file.text().strip() != str(f):
             return None
         self.calib_file.setText("")
-        self.calibration.setCurrentIndex(self.calibration.findData("exif"))
+        self.calibration.setCurrentIndex(self.calibration.findData("auto"))
         return f
 
     def set_enabled_for_run(self, enabled: bool) -> None:

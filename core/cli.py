@@ -127,7 +127,7 @@ def _options_from_args(a):
     from .frontend.features import FeatureOptions
     from .frontend.run import FrontendOptions
     from .graph.cover import CoverOptions
-    from .pipeline import PipelineOptions
+    from .pipeline import Intrinsics, PipelineOptions
     from .solver import SolverOptions
 
     if a.overlap < 1:
@@ -136,7 +136,7 @@ def _options_from_args(a):
     frontend = FrontendOptions(features=FeatureOptions(backend=a.features), pairing=a.pairing, overlap=a.overlap,
                                threads=threads)
     cover = CoverOptions(angle_cos_threshold=a.angle_threshold, epipole_threshold=a.epipole_threshold)
-    return PipelineOptions(method=a.method, calibration=a.calibration, focal=a.focal, uncalibrated=a.uncalibrated,
+    return PipelineOptions(method=a.method, intrinsics=Intrinsics.from_flags(a.calibration, a.focal, a.uncalibrated),
                            refine_focal=a.refine_focal,
                            frontend=frontend,
                            solver=SolverOptions(cover=cover, refine=a.refine,

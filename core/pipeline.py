@@ -60,14 +60,53 @@ STAGES = ("features", "matching", "cover", "averaging", "recovery", "bundle_adju
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 
 
+INTRINSICS_SOURCES = ("auto", "file", "focal", "none")
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Where the camera intrinsics come from: one choice, so two sources can never both be set.
+
+    auto: a calibration file beside the images, else EXIF, else none (a
+    database's own cameras); file: a calibration file (KITTI calib.txt, a
+    3x3 K.txt, COLMAP cameras.txt/.bin); focal: one focal length in pixels,
+    principal point at the image centre; none: uncalibrated, self-calibrated
+    at the end.
+    """
+
+    source: str = "auto"  # one of INTRINSICS_SOURCES
+    file: str | None = None  # source "file" only
+    focal: float | None = None  # source "focal" only, pixels
+
+    def __post_init__(self):
+        if self.source not in INTRINSICS_SOURCES:
+            raise InputError(f"unknown intrinsics source {self.source!r}: one of {', '.join(INTRINSICS_SOURCES)}")
+        if (self.file is not None) != (self.source == "file"):
+            raise InputError("a calibration file goes with the intrinsics source 'file', and that source needs one")
+        if self.source == "focal":
+            if self.focal is None or not np.isfinite(self.focal) or self.focal <= 0:
+                raise InputError(f"--focal must be a positive number of pixels, got {self.focal}")
+        elif self.focal is not None:
+            raise InputError("a focal length goes with the intrinsics source 'focal' only")
+
+    @classmethod
+    def from_flags(cls, calibration=None, focal=None, uncalibrated: bool = False) -> Intrinsics:
+        """From the command line's --calibration FILE, --focal PX and --uncalibrated, of which at most one."""
+        if (calibration is not None) + (focal is not None) + bool(uncalibrated) > 1:
+            raise InputError("give at most one of --calibration, --focal and --uncalibrated")
+        if calibration is not None:
+            return cls("file", file=str(calibration))
+        if focal is not None:
+            return cls("focal", focal=float(focal))
+        return cls("none") if uncalibrated else cls()
+
+
 @dataclass(frozen=True)
 class PipelineOptions:
     """Everything `linea reconstruct` can be told. Defaults are the documented ones."""
 
     method: str = AUTO  # or a name of methods.METHODS
-    calibration: str | None = None  # KITTI calib.txt, 3x3 K.txt, COLMAP cameras.txt/.bin
-    focal: float | None = None  # pixels; principal point at the image centre
-    uncalibrated: bool = False
+    intrinsics: Intrinsics = field(default_factory=Intrinsics)
     # bundle adjustment's focal length for calibrated input: "auto" refines a prior (EXIF, --focal, a
     # database's prior) and keeps a calibration file's; "on" refines any, "off" keeps any. A
     # self-calibrated focal length is always refined.
@@ -154,7 +193,7 @@ class Result:
 
 
 # The dataclasses a Result is made of: all that a saved result (`core.io.archive`) may name.
-RESULT_TYPES = (Result, Inputs, PipelineOptions, FrontendOptions, FeatureOptions, MatchOptions, SolverOptions,
+RESULT_TYPES = (Result, Inputs, PipelineOptions, Intrinsics, FrontendOptions, FeatureOptions, MatchOptions, SolverOptions,
                 CoverOptions, AveragingOptions, ViewGraph, Tracks, TripletCover, Averaged, PairBlocks,
                 AveragingResult, VirtualCameras, Model)
 
@@ -228,20 +267,16 @@ FOCAL_PRIOR_CHANGE = 0.10
 def resolve_intrinsics(options: PipelineOptions, names, paths, sizes) -> tuple[np.ndarray | None, str, bool]:
     """K per image, where it came from (file, focal, a calibration file beside the images, EXIF, or none), and
     whether it is a prior that bundle adjustment refines (EXIF, --focal) rather than a calibration."""
-    given = [options.calibration is not None, options.focal is not None, options.uncalibrated]
-    if sum(given) > 1:
-        raise InputError("give at most one of --calibration, --focal and --uncalibrated")
     n = len(names)
     if options.refine_focal not in REFINE_FOCAL:
         raise InputError(f"--refine-focal must be one of {', '.join(REFINE_FOCAL)}, not {options.refine_focal!r}")
-    if options.uncalibrated:
+    given = options.intrinsics
+    if given.source == "none":
         return None, "none (--uncalibrated)", False
-    if options.calibration is not None:
-        return read_calibration(options.calibration, n, sizes), f"file {options.calibration}", False
-    if options.focal is not None:
-        if not np.isfinite(options.focal) or options.focal <= 0:
-            raise InputError(f"--focal must be a positive number of pixels, got {options.focal}")
-        return K_from_focal(float(options.focal), sizes), f"--focal {options.focal:g} px", True
+    if given.source == "file":
+        return read_calibration(given.file, n, sizes), f"file {given.file}", False
+    if given.source == "focal":
+        return K_from_focal(given.focal, sizes), f"--focal {given.focal:g} px", True
     if paths is not None:
         folder = Path(paths[0]).parent
         for name in CALIBRATION_FILES:  # a calibration shipped with the images, as KITTI does
@@ -268,10 +303,10 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
     elif kind == "database":
         K, prior = None, False
         source = "COLMAP database cameras"
-        if options.calibration is not None or options.focal is not None or options.uncalibrated:
+        if options.intrinsics.source != "auto":
             names, sizes = _database_images(path)
             K, source, prior = resolve_intrinsics(options, names, None, sizes)
-        graph = read_database(path, K=K, calibrated=False if options.uncalibrated else None,
+        graph = read_database(path, K=K, calibrated=False if options.intrinsics.source == "none" else None,
                               threads=options.frontend.threads, progress=for_stage(progress, "matching"),
                               cancel=cancel)
         if graph.calibrated and K is None:
@@ -560,7 +595,7 @@ class _Run:
 
 
 def _input_key(path: Path, o: PipelineOptions):
-    return (str(Path(path).resolve()), o.calibration, o.focal, o.uncalibrated, replace(o.frontend, threads=1))
+    return str(Path(path).resolve()), o.intrinsics, replace(o.frontend, threads=1)
 
 
 def _cover_key(path: Path, o: PipelineOptions):

@@ -29,6 +29,14 @@ def no_temporary_folders(parent: Path) -> bool:
     return not [p.name for p in parent.iterdir() if p.name.startswith(".")]
 
 
+def test_a_focal_length_that_is_no_length(tmp_path):
+    """A focal length that is no length: one line, exit 2, nothing written (argparse refuses two sources)."""
+    out = tmp_path / "out"
+    for flags, words in ((["--focal", "0"], "positive number of pixels"),
+                         (["--focal", "nan"], "positive number of pixels")):
+        assert_clean_failure(cli("reconstruct", CALIB.parent, "--out", out, *flags), out, 2, words)
+
+
 def test_hostile_names_for_images_and_output(tmp_path):
     """Spaces, unicode, shell characters and a 200-character name, in the images and in the output path."""
     src = kitti_frames(tmp_path, range(6))

@@ -26,7 +26,7 @@ import numpy as np
 from ..evaluate import mean_of_means
 from ..frontend.run import FrontendOptions
 from ..tracks import build_tracks
-from ..pipeline import Inputs, PipelineOptions, load_input
+from ..pipeline import Inputs, Intrinsics, PipelineOptions, load_input
 from ..solver import REFINE_STEPS
 from .common import linea_on_graph, markdown_table, median, plot_panels, write_json
 from .kitti import PAPER_06, read_snippet, subsequence_input, subsequences
@@ -48,7 +48,7 @@ def configurations(calibrated: bool) -> list[tuple[str, PipelineOptions]]:
     out = []
     for label, (method, virtual, constraints) in (CALIBRATED if calibrated else UNCALIBRATED).items():
         for step in REFINE_STEPS if calibrated else ("none",):
-            options = PipelineOptions(method=method, uncalibrated=not calibrated)
+            options = PipelineOptions(method=method, intrinsics=Intrinsics("auto" if calibrated else "none"))
             averaging = replace(options.solver.averaging, essential_constraints=constraints)
             options = replace(options, solver=replace(options.solver, virtual_cameras=virtual, refine=step,
                                                       averaging=averaging))
@@ -152,7 +152,7 @@ def main(a) -> int:
 def _kitti(a, report, ba: bool) -> None:
     root = Path(a.kitti)
     frames, poses = read_snippet(root)
-    base = PipelineOptions(calibration=str(root / "calib.txt"), frontend=FrontendOptions(threads=a.threads))
+    base = PipelineOptions(intrinsics=Intrinsics("file", file=str(root / "calib.txt")), frontend=FrontendOptions(threads=a.threads))
     for size in a.sizes:
         subs = subsequences(len(frames), size)[: a.max_subsequences or None]
         runs = []

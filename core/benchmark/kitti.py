@@ -20,7 +20,7 @@ import numpy as np
 from ..evaluate import mean_of_means
 from ..frontend.run import FrontendOptions
 from ..io.images import natural_key
-from ..pipeline import PipelineOptions, load_input
+from ..pipeline import Intrinsics, PipelineOptions, load_input
 from .common import linea_on_graph, markdown_table, median, peer_row, plot, with_method, write_json
 from .peers import run_peer
 
@@ -76,7 +76,7 @@ def main(a) -> int:
     mode = "calibrated" if calibrated else "uncalibrated"
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    base = PipelineOptions(calibration=str(root / "calib.txt") if calibrated else None, uncalibrated=not calibrated,
+    base = PipelineOptions(intrinsics=Intrinsics("file", file=str(root / "calib.txt")) if calibrated else Intrinsics("none"),
                            frontend=FrontendOptions(threads=a.threads))
     methods = ["vc", "r4"]
     labels = {"vc": "Linea VC", "r4": "Linea R4", "glomap": "GLOMAP", "colmap": "COLMAP incremental"}

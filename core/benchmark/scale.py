@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..evaluate import pose_errors
-from ..pipeline import STAGES, Inputs, PipelineOptions
+from ..pipeline import STAGES, Inputs, Intrinsics, PipelineOptions
 from .averaging import straightest_window
 from .common import markdown_table, plot, write_json
 
@@ -139,7 +139,7 @@ def run_images(n: int, seed: int, threads: int, workdir: Path) -> dict:
     t = time.perf_counter()
     images, K_file = render_folder(scene, workdir)
     render_s = time.perf_counter() - t
-    options = PipelineOptions(calibration=str(K_file), seed=seed,
+    options = PipelineOptions(intrinsics=Intrinsics("file", file=str(K_file)), seed=seed,
                               frontend=replace(PipelineOptions().frontend, threads=threads))
     with StageMonitor() as mon:
         result = pipeline.run(images, options, cache=workdir / "database.db", on_stage=mon.on_stage)

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import LineaError
+
 OUTLINE = "outline"
 PLAIN = (bool, int, float, str, type(None))
 
@@ -138,7 +140,7 @@ def _dataclass(by_name: dict, name: str, values: dict):
         raise ArchiveError(f"{name} has no field(s) {', '.join(sorted(unknown))}: saved by another version")
     try:
         obj = cls(**{k: v for k, v in values.items() if fields[k].init})
-    except TypeError as e:  # a required field missing
+    except (TypeError, ValueError, LineaError) as e:  # a required field missing, a value its checks refuse
         raise ArchiveError(f"{name} cannot be rebuilt ({e}): saved by another version") from None
     for k, v in values.items():
         if not fields[k].init:

@@ -12,7 +12,8 @@ import pytest
 
 from app import layout, project, scene_build
 from app.options_io import options_from_dict, options_to_dict
-from core.pipeline import PipelineOptions, first_stage_to_run
+from core.errors import InputError
+from core.pipeline import Intrinsics, PipelineOptions, first_stage_to_run
 from tests.helpers import assert_same_tree, synthetic_result
 
 
@@ -47,7 +48,7 @@ def test_plan_positions_keep_a_straight_path_straight():
 
 
 def test_options_round_trip_through_json():
-    o = PipelineOptions(method="r4", focal=700.0)
+    o = PipelineOptions(method="r4", intrinsics=Intrinsics("focal", focal=700.0))
     o = replace(o, solver=replace(o.solver, cover=replace(o.solver.cover, angle_cos_threshold=0.99)))
     unknown = []
     back = options_from_dict(options_to_dict(o), unknown=unknown)
@@ -56,6 +57,33 @@ def test_options_round_trip_through_json():
     d["solver"]["cover"]["no_such_option"] = 1
     back = options_from_dict(d, unknown=unknown)
     assert back == o and unknown == ["solver.cover.no_such_option"]
+
+
+def test_settings_saved_with_three_calibration_keys_read_as_one_intrinsics_value():
+    """Projects of format 2 kept --calibration, --focal and --uncalibrated apart, and the solver its own seed."""
+    old = {"calibration": None, "focal": 650.0, "uncalibrated": False, "seed": 3, "solver": {"seed": 3}}
+    unknown = []
+    o = options_from_dict(old, unknown=unknown)
+    assert o.intrinsics == Intrinsics("focal", focal=650.0) and o.seed == 3 and unknown == []
+    assert options_from_dict({"uncalibrated": True}).intrinsics == Intrinsics("none")
+    assert options_from_dict({"calibration": "K.txt", "focal": None}).intrinsics == Intrinsics("file", file="K.txt")
+    with pytest.raises(InputError, match="at most one"):
+        options_from_dict({"calibration": "K.txt", "focal": 650.0})
+
+
+def test_intrinsics_is_one_checked_choice():
+    from core.pipeline import INTRINSICS_SOURCES
+    from app.settings_panel import CALIBRATIONS
+
+    assert [k for k, _, _ in CALIBRATIONS] and {k for k, _, _ in CALIBRATIONS} == set(INTRINSICS_SOURCES)
+    for bad in (dict(source="focal"), dict(source="focal", focal=-1.0), dict(source="focal", focal=float("nan")),
+                dict(source="file"), dict(source="auto", focal=700.0), dict(source="none", file="K.txt"),
+                dict(source="exif")):
+        with pytest.raises(InputError):
+            Intrinsics(**bad)
+    with pytest.raises(InputError, match="at most one of --calibration, --focal and --uncalibrated"):
+        Intrinsics.from_flags("K.txt", None, True)
+    assert Intrinsics.from_flags() == Intrinsics() and Intrinsics.from_flags(focal=7) == Intrinsics("focal", focal=7.0)
 
 
 def test_first_stage_to_run(mixed):
@@ -163,14 +191,14 @@ def test_settings_panel_defaults_tooltips_and_round_trip(themed_app):
     assert o.solver.cover == d.solver.cover
     for w in s.widgets():
         assert w.toolTip().strip(), f"{type(w).__name__} has no tooltip"
-    want = replace(d, method="r4", focal=650.0, bundle_adjustment=False, seed=4,
+    want = replace(d, method="r4", intrinsics=Intrinsics("focal", focal=650.0), bundle_adjustment=False, seed=4,
                    frontend=replace(d.frontend, pairing="exhaustive", overlap=4, threads=2),
                    solver=replace(d.solver, cover=replace(d.solver.cover, angle_cos_threshold=0.99,
                                                                   epipole_threshold=0.05)))
     s.set_options(want)
     assert s.options() == want
     s.calibration.setCurrentIndex(s.calibration.findData("none"))
-    assert s.options().uncalibrated and s.options().focal is None
+    assert s.options().intrinsics == Intrinsics("none")
     assert "≈ 8.1°" in s.angle_deg.text()
 
 

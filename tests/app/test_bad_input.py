@@ -170,7 +170,7 @@ def test_a_new_folder_does_not_inherit_the_previous_folders_calibration(window, 
     s = window.settings
     assert window.open_path(sample6) and s.calibration_source() == "file"
     assert window.open_path(other)
-    assert s.calibration_source() == "exif" and s.calib_file.text() == ""
+    assert s.calibration_source() == "auto" and s.calib_file.text() == ""
     assert "calibration file of the previous folder" in window.log_panel.plain_text()
     assert window.open_path(sample6) and s.calibration_source() == "file"  # found again
     chosen = tmp_path / "K.txt"
