@@ -1,9 +1,14 @@
 """A progress bar per pipeline stage, with an ETA while it runs and its time (and summary) when done.
 
-The ETA is the plain linear estimate, elapsed × (1 − f) / f, shown once a
-stage has made some progress. ADMM reports iterations against its cap (it
-usually converges far sooner), so its ETA is an upper bound and says so.
-Stages that report no fractions (recovery) show a busy bar.
+The ETA is linear in the rate measured since the stage's first finished
+item, (t − t₁) / (f − f₁) × (1 − f): the time before it (starting worker
+processes, writing the cache) is no part of the rate, and would have made
+the estimate wrong for the whole stage. Once the fraction reaches 1 a stage
+may still have steps without a fraction of their own (matching screens
+baselines and builds tracks); it then shows its elapsed time, not "ETA 0".
+ADMM reports iterations against its cap (it usually converges far sooner),
+so its ETA is an upper bound and says so. Stages that report no fractions
+(recovery) show a busy bar.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ class StageRow:
         self.state = "pending"
         self.fraction = 0.0
         self.t0 = None
+        self.first = None  # (time, fraction) of the first report of progress: where the rate is measured from
         self.message = ""
         self.summary = ""
 
@@ -73,7 +79,7 @@ class ProgressPanel(QWidget):
         for r in self.rows.values():
             self._set(r, "pending", 0.0)
             r.summary = r.message = ""
-            r.t0 = None
+            r.t0 = r.first = None
             r.detail.setText("")
             r.detail.setToolTip("")
 
@@ -99,6 +105,8 @@ class ProgressPanel(QWidget):
             self.stage_started(stage)
         r.message = message
         r.fraction = fraction
+        if r.first is None and fraction > 0:
+            r.first = (time.perf_counter(), fraction)
         if r.bar.maximum() == 0:
             r.bar.setRange(0, 1000)
         r.bar.setValue(int(1000 * fraction))
@@ -155,13 +163,17 @@ class ProgressPanel(QWidget):
     def _refresh(self, r: StageRow):
         if r.state != "running" or r.t0 is None:
             return
-        el = time.perf_counter() - r.t0
+        now = time.perf_counter()
         f = r.fraction
-        if f > 0.02 and r.bar.maximum() > 0:
-            eta = el * (1 - f) / f
-            txt = ("≤ " if r.stage in UPPER_BOUND_ETA else "") + f"ETA {format_seconds(eta)}"
+        eta = None
+        if r.first is not None and f < 1.0 and r.bar.maximum() > 0:
+            t1, f1 = r.first
+            if f - f1 > 0.02:
+                eta = (now - t1) * (1 - f) / (f - f1)
+        if eta is None:
+            txt = format_seconds(now - r.t0)
         else:
-            txt = format_seconds(el)
+            txt = ("≤ " if r.stage in UPPER_BOUND_ETA else "") + f"ETA {format_seconds(eta)}"
         r.detail.setText(txt)
         r.detail.setToolTip(r.message)
 

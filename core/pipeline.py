@@ -321,7 +321,12 @@ def load_input(path: str | Path, options: PipelineOptions = PipelineOptions(), p
     _check(cancel)
     if len(graph.pairs) == 0:
         raise ReconstructionError(f"{path}: no image pair could be matched and verified (no overlap?)")
+    step = for_stage(progress, "matching")  # the matching stage's last steps, which have no fraction of their own
+    if step is not None:
+        step(1.0, "screening the pairs' baselines")
     graph = screen_baselines(graph, options.frontend.threshold_px)
+    if step is not None:
+        step(1.0, "building tracks")
     tracks = build_tracks(graph)
     return Inputs(kind, path, graph, tracks, source, images_dir, focal_prior=prior)
 

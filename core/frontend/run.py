@@ -176,6 +176,8 @@ def extract_and_match(image_set, K: np.ndarray | None, options: FrontendOptions 
 
     t1 = time.perf_counter()
     pairs = make_pairs(n, options.pairing, options.overlap)
+    if progress is not None:  # matching starts now: writing the cache and starting the workers are its work
+        progress("matching", 0.0, f"{len(pairs)} pairs to match")
     tried: set = set()
     db = None
     if cache is not None:

@@ -83,11 +83,20 @@ def test_progress_panel_eta_and_outcomes(themed_app):
     panel = ProgressPanel()
     panel.start_run()
     panel.stage_started("matching")
-    panel.rows["matching"].t0 = time.perf_counter() - 10.0  # ten seconds in, half done
+    row = panel.rows["matching"]
+    row.t0 = time.perf_counter() - 14.0  # 4 s of starting workers, then 10 s for the first half of the pairs
+    panel.progress("matching", 0.0, "95 pairs to match")
+    assert panel.eta_text("matching") == "14.0 s"  # nothing done yet: no rate, the time so far
+    panel.progress("matching", 0.05, "matching 1/20")
+    row.first = (time.perf_counter() - 10.0, 0.05)
     panel.progress("matching", 0.5, "matching 10/20")
-    assert panel.eta_text("matching") == "ETA 10.0 s"
+    assert panel.eta_text("matching") == "ETA 11.1 s"  # the rate since the first pair, not since the start
+    panel.progress("matching", 1.0, "building tracks")
+    assert panel.eta_text("matching") == "14.0 s"  # all pairs done, the last steps have no ETA: not "ETA 0"
     panel.stage_started("averaging")
     panel.rows["averaging"].t0 = time.perf_counter() - 1.0
+    panel.progress("averaging", 0.05, "ADMM iteration 50")
+    panel.rows["averaging"].first = (time.perf_counter() - 1.0, 0.05)
     panel.progress("averaging", 0.25, "ADMM iteration 250")
     assert panel.eta_text("averaging").startswith("≤ ETA")  # iterations against the cap: an upper bound
     panel.stage_finished("matching", 12.3, "95 verified pairs of 105")
