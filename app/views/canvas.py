@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from PySide6.QtCore import QPointF, QRectF, Qt, Signal
 from PySide6.QtGui import QBrush, QColor, QFont, QPainter, QPainterPath, QPainterPathStroker, QPen, QPolygonF
-from PySide6.QtWidgets import (QGraphicsEllipseItem, QGraphicsItem, QGraphicsPathItem, QGraphicsScene,
+from PySide6.QtWidgets import (QGraphicsEllipseItem, QGraphicsItem, QGraphicsPathItem, QGraphicsRectItem, QGraphicsScene,
                                QGraphicsSimpleTextItem, QGraphicsView)
 
 from .. import style
@@ -63,6 +63,11 @@ class NodeItem(_HoverRestyle, QGraphicsEllipseItem):
             f.setPointSizeF(7.5)
             self.label.setFont(f)
             self.label.setBrush(QBrush(qcolor(style.TEXT, max(alpha, 140))))
+            # a backing in the canvas colour keeps the label legible over the edges that cross it
+            backing = QGraphicsRectItem(self.label.boundingRect().adjusted(-1.5, 0, 1.5, 0), self.label)
+            backing.setFlag(QGraphicsItem.ItemStacksBehindParent, True)
+            backing.setBrush(QBrush(qcolor(style.BACKGROUND, 200)))
+            backing.setPen(Qt.NoPen)
             self.place_label("below")
         self._restyle()
 

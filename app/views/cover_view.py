@@ -23,10 +23,10 @@ from core.methods import METHODS
 from .. import layout, style
 from ..icons import qicon
 from .canvas import EdgeItem, GraphCanvas, NodeItem, to_scene
-from .graph_view import short_name
+from .graph_view import short_names
 from .panel import ViewPanel, legend_label
 
-LABEL_LIMIT = 400  # above this many shown triplets, labels only in tooltips
+LABEL_LIMIT = 400  # above this many triplets of a kind (kept, all shown), their labels are only in tooltips
 
 
 class CoverView(QWidget):
@@ -152,11 +152,13 @@ class CoverView(QWidget):
             self.edges.append(e)
         vmap = explain.virtual_of_triplet(r)
         res = explain.triplet_averaging_residuals(r)
-        labels = len(idx) <= LABEL_LIMIT
-        for k in idx:
+        n_kept = int(c.kept[idx].sum())
+        labels = np.where(c.kept[idx], n_kept <= LABEL_LIMIT, len(idx) <= LABEL_LIMIT)  # kept ones first
+        short = short_names(g.names)
+        for k, labelled in zip(idx, labels):
             role = self.node_role(k)
             a_, b_, c_ = (int(x) for x in c.triplets[k])
-            names = " · ".join(short_name(g.names[x]) for x in (a_, b_, c_))
+            names = " · ".join(short[x] for x in (a_, b_, c_))
             tip = (f"<b>Triplet {k}: {g.names[a_]}, {g.names[b_]}, {g.names[c_]}</b><br>"
                    f"{'collinear' if c.collinear[k] else 'general position'} (max |cos| {c.angle_cos[k]:.5f}, "
                    f"threshold {c.options.angle_cos_threshold})<br>{c.reason[k]}")
@@ -166,7 +168,7 @@ class CoverView(QWidget):
                 tip += f"<br>virtual camera v{vmap[k]}"
             tip += "<br><i>click to inspect</i>"
             kept = bool(c.kept[k])
-            node = NodeItem(int(k), 7.0 if kept else 4.0, style.ROLE[role], names if labels else "",
+            node = NodeItem(int(k), 7.0 if kept else 4.0, style.ROLE[role], names if labelled else "",
                             alpha=255 if kept else 80, tooltip=tip)
             node.setPos(to_scene(pos[k]))
             sc.addItem(node)
@@ -190,47 +192,57 @@ class CoverView(QWidget):
         self._update_highlight()
 
     def _update_labels(self):
-        """Per row: shrink nodes that would overlap, and show labels only where they fit."""
+        """Shrink nodes that would overlap their neighbours, then label as many as fit."""
         if not self.nodes:
             return
         scale = self.canvas.transform().m11()
-        if self.layout_mode.currentData() != "sequence":
-            self._update_labels_free(scale)
-            return
-        rows: dict[float, list[NodeItem]] = {}
-        for node in self.nodes.values():
-            rows.setdefault(round(node.pos().y(), 3), []).append(node)
-        for nodes in rows.values():
-            xs = sorted(n.pos().x() for n in nodes)
-            gap = min((b - a for a, b in zip(xs, xs[1:])), default=1e9) * scale
-            for n in nodes:
-                full = 7.0 if self.result.cover.kept[n.key] else 4.0
-                n.set_radius(float(np.clip(0.42 * gap, 2.5, full)))
-                d = self.virtual_nodes.get(n.key)
-                if d is not None:
-                    d.set_radius(float(np.clip(0.3 * gap, 2.5, 4.5)))
-                    n.place_badge()
-            labelled = [n for n in nodes if n.label is not None]
-            if labelled:
-                width = max(n.label.boundingRect().width() for n in labelled)
-                for n in labelled:
-                    n.label.setVisible(bool(gap >= width + 6))
-
-    def _update_labels_free(self, scale: float):
-        """Spring layout: size and label each node by the distance to its nearest neighbour on screen."""
         nodes = list(self.nodes.values())
+        kept = self.result.cover.kept
         xy = np.array([[n.pos().x(), n.pos().y()] for n in nodes]) * scale
-        if len(xy) > 1:
+        if self.layout_mode.currentData() == "sequence":  # nodes in rows: the closest pair of a row sets its size
+            gap = np.full(len(nodes), 1e9)
+            rows = np.round(xy[:, 1], 1)
+            for y in np.unique(rows):
+                row = np.flatnonzero(rows == y)
+                if len(row) > 1:
+                    gap[row] = np.diff(np.sort(xy[row, 0])).min()
+        elif len(nodes) > 1:
             d = np.sqrt(((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1))
             np.fill_diagonal(d, np.inf)
-            nn = d.min(axis=1)
+            gap = d.min(axis=1)
         else:
-            nn = np.full(len(xy), 1e9)
-        for n, gap in zip(nodes, nn):
-            full = 7.0 if self.result.cover.kept[n.key] else 4.0
-            n.set_radius(float(np.clip(0.42 * gap, 2.5, full)))
-            if n.label is not None:
-                n.label.setVisible(bool(gap >= n.label.boundingRect().width() + 6))
+            gap = np.full(len(nodes), 1e9)
+        for n, g in zip(nodes, gap):
+            n.set_radius(float(np.clip(0.42 * g, 2.5, 7.0 if kept[n.key] else 4.0)))
+            d = self.virtual_nodes.get(n.key)
+            if d is not None:
+                d.set_radius(float(np.clip(0.3 * g, 2.5, 4.5)))
+                n.place_badge()
+        self._place_labels(nodes, xy, np.array([kept[n.key] for n in nodes]))
+
+    @staticmethod
+    def _place_labels(nodes: list, xy: np.ndarray, first: np.ndarray) -> None:
+        """Show a label where it covers no other node and no label already shown: the `first` nodes (kept
+        triplets) first, then in reading order. At the default zoom a crowded row shows every second or third label; zooming in shows
+        the rest (a label hidden for room is always in the node's tooltip)."""
+        radius = np.array([n.radius for n in nodes])
+        boxes = np.zeros((0, 4))
+        order = sorted(range(len(nodes)), key=lambda i: (not first[i], xy[i, 1], xy[i, 0]))
+        for i in order:
+            label = nodes[i].label
+            if label is None:
+                continue
+            b, o = label.boundingRect(), label.pos()
+            x0, y0 = xy[i, 0] + o.x(), xy[i, 1] + o.y()
+            x1, y1 = x0 + b.width(), y0 + b.height()
+            covers = ((xy[:, 0] + radius > x0) & (xy[:, 0] - radius < x1)
+                      & (xy[:, 1] + radius > y0) & (xy[:, 1] - radius < y1))
+            covers[i] = False
+            overlaps = ((boxes[:, 0] < x1 + 8) & (boxes[:, 2] > x0 - 8) & (boxes[:, 1] < y1) & (boxes[:, 3] > y0))
+            fits = not covers.any() and not overlaps.any()
+            label.setVisible(bool(fits))
+            if fits:
+                boxes = np.vstack([boxes, [x0, y0, x1, y1]])
 
     def _update_highlight(self):
         if self.result is None:

@@ -10,6 +10,7 @@ is a reconstruction, by the cameras' positions seen from above.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 from PySide6.QtCore import Signal
@@ -31,6 +32,17 @@ def short_name(name: str) -> str:
     if stem.isdigit():
         return stem.lstrip("0") or "0"
     return stem if len(stem) <= 10 else "…" + stem[-9:]
+
+
+def short_names(names: list[str]) -> list[str]:
+    """Node labels for a set of images: their numbers when all are numbered alike ("cam0007.png" -> "7",
+    KITTI's "000007.png" -> "7"), else `short_name` of each."""
+    stems = [n.rsplit(".", 1)[0] for n in names]
+    prefix = os.path.commonprefix(stems).rstrip("0123456789")
+    rest = [s[len(prefix):] for s in stems]
+    if rest and all(r.isdigit() for r in rest):
+        return [r.lstrip("0") or "0" for r in rest]
+    return [short_name(n) for n in names]
 
 
 def pair_tooltip(p: explain.PairRecord) -> str:
@@ -189,13 +201,14 @@ class GraphView(QWidget):
             self.edges[p] = e
         degree = np.bincount(g.pairs.ravel(), minlength=n) if len(g.pairs) else np.zeros(n, int)
         reg = explain.registered(r)
+        labels = short_names(g.names)
         for i in range(n):
             role = roles[i]
             tip = (f"<b>{g.names[i]}</b><br>{len(g.keypoints[i]):,} keypoints, {degree[i]} verified pairs<br>"
                    + {"collinear": "in a collinear triplet", "normal": "registered",
                       "unregistered": "not registered"}[role]
                    + "<br><i>click to select</i>")
-            node = NodeItem(i, 9.0, style.ROLE[role], short_name(g.names[i]), tooltip=tip)
+            node = NodeItem(i, 9.0, style.ROLE[role], labels[i], tooltip=tip)
             node.place_label("left" if vertical else "below")
             node.setPos(to_scene(pos[i]))
             sc.addItem(node)

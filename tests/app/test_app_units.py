@@ -210,3 +210,13 @@ def test_focal_summary_says_where_the_focal_length_came_from():
         {"focal_px_median": 707.0}, {}]}
     assert focal_summary(report) == ("2991 px (refined in BA from EXIF focal length, 2866 px); 707 px (self-calibrated)")
     assert focal_summary({"calibration_source": "none", "models": [{}]}) == "none (projective result)"
+
+
+def test_short_names_number_images_that_are_numbered_alike():
+    from app.views.graph_view import short_names
+
+    assert short_names(["000000.png", "000007.png", "000012.png"]) == ["0", "7", "12"]
+    assert short_names(["cam0000", "cam0001", "cam0015"]) == ["0", "1", "15"]
+    assert short_names(["IMG_1234.JPG", "IMG_1299.JPG"]) == ["1234", "1299"]
+    assert short_names(["door.jpg", "window.jpg"]) == ["door", "window"]
+    assert short_names(["a_very_long_file_name.jpg", "b1.jpg"]) == ["…file_name", "b1"]

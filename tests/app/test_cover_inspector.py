@@ -124,3 +124,35 @@ def test_edge_hover_and_match_viewer(finished, qtbot):
     assert mv.n_drawn["inliers"] == len(g.inliers[p])
     assert pixel_std(mv.grab().toImage()) > 4
     mv.close()
+
+
+def test_triplet_labels_show_at_the_default_zoom_without_overlapping(themed_app, qtbot):
+    """Issue 18 item 10: triplet nodes were labelled only once every label of a row fitted, never at the
+    default zoom. Now as many as fit are shown, none over another, and zooming in shows more."""
+    r = synthetic_result("line", n=16, method="r4")
+    w = make_window()
+    try:
+        w.resize(1600, 1000)
+        w.show()
+        w._show_result(r)
+        qtbot.wait(100)
+        view = w.cover_view
+        canvas = view.canvas
+
+        def shown():
+            boxes = []
+            for node in view.nodes.values():
+                if node.label is not None and node.label.isVisible():
+                    t = node.label.deviceTransform(canvas.viewportTransform())
+                    boxes.append(t.mapRect(node.label.boundingRect()))
+            return boxes
+
+        boxes = shown()
+        kept = int(r.cover.kept.sum())
+        assert kept >= 12 and len(boxes) >= kept // 4, (len(boxes), kept)
+        assert not any(a.intersects(b) for i, a in enumerate(boxes) for b in boxes[i + 1:])
+        canvas.scale(4.0, 4.0)
+        view._update_labels()
+        assert len(shown()) > len(boxes)
+    finally:
+        w.close()
