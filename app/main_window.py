@@ -23,6 +23,7 @@ from PySide6.QtWidgets import (QApplication, QDockWidget, QFileDialog, QInputDia
 
 from core import __version__
 from core.errors import InputError
+from core.io.output import reprojection_summary
 from core.pipeline import CACHE_FILES, IMAGE_SUFFIXES, STAGE_TABLE, PipelineOptions, first_stage_to_run
 
 from . import project as projects
@@ -477,9 +478,8 @@ class MainWindow(QMainWindow):
         self._show_result(result)
         self.unsaved = self.project_dir is None  # in a project, it is saved just below
         r = result.report()
-        log.info("done: %s, %d of %d cameras registered, %.3f px (%.3f px before BA), %s",
-                 r["method"], r["n_registered"], r["n_images"], r["mean_reprojection_error_px"],
-                 r["mean_reprojection_error_px_before_ba"], format_seconds(time.perf_counter() - self._run_t0))
+        log.info("done: %s, %d of %d cameras registered, %s, %s", r["method"], r["n_registered"], r["n_images"],
+                 reprojection_summary(r), format_seconds(time.perf_counter() - self._run_t0))
         log.info("focal length: %s", focal_summary(r))
         if result.notes:  # core has logged them as warnings already
             self.statusBar().showMessage("Note: " + "; ".join(result.notes), 15000)

@@ -147,6 +147,7 @@ def _options_from_args(a):
 
 def reconstruct(a) -> int:
     from . import pipeline
+    from .io import output
 
     out = Path(a.out)
     if out.exists() and not a.overwrite:
@@ -170,9 +171,7 @@ def reconstruct(a) -> int:
     finally:
         shutil.rmtree(work, ignore_errors=True)
     r = result.report()
-    print(f"{r['method']}: registered {r['n_registered']} of {r['n_images']} images, "
-          f"reprojection error {r['mean_reprojection_error_px']:.3f} px "
-          f"({r['mean_reprojection_error_px_before_ba']:.3f} px before BA), "
+    print(f"{r['method']}: registered {r['n_registered']} of {r['n_images']} images, {output.reprojection_summary(r)}, "
           f"{r['triplets']['total']} triplets ({r['triplets']['collinear']} collinear, "
           f"{r['triplets']['virtual_cameras']} virtual cameras), {r['timings_s']['total']:.1f} s -> {out}")
     for note in result.notes:

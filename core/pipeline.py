@@ -44,8 +44,8 @@ from .nview import PairBlocks
 from .progress import Progress, StageEvent, for_stage
 from .recovery.triangulate import to_euclidean, triangulate
 from .refine.euclidean import bundle_adjust, shares_intrinsics
-from .refine.filtering import (MIN_MODEL_CAMERAS, abnormal_cameras, clean, drop_weak_cameras, min_observations,
-                               unregister)
+from .refine.filtering import (MIN_MODEL_CAMERAS, abnormal_cameras, all_observation_errors, clean, drop_weak_cameras,
+                               min_observations, unregister)
 from .refine.projective import ProjectiveBAOptions, projective_bundle_adjust
 from .refine.resection import register_remaining
 from .refine.selfcalib import metric_upgrade
@@ -157,11 +157,23 @@ class Result:
     def calibrated(self) -> bool:
         return self.averaged.calibrated
 
+    def reprojection(self, models: list[Model]) -> dict:
+        """The reprojection error of `models` over all the input's observations of their registered images, and
+        what their cleaning removed (`refine.filtering.all_observation_errors`)."""
+        parts = [all_observation_errors(m, self.inputs.tracks) for m in models]
+        e = np.concatenate([p.errors for p in parts]) if parts else np.zeros(0)
+        return {"mean_px": float(e.mean()) if len(e) else float("nan"),
+                "median_px": float(np.median(e)) if len(e) else float("nan"), "observations": int(len(e)),
+                "inliers": int(sum(len(p.inlier_errors) for p in parts)),
+                "points": int(sum(len(m.points) for m in models)),
+                "observations_removed": int(sum(p.observations_removed for p in parts)),
+                "points_removed": int(sum(p.points_removed for p in parts)),
+                "unprojectable": int(sum(p.unprojectable for p in parts))}
+
     def report(self) -> dict:
         g = self.inputs.graph
         n_reg = int(registered_images(self.models, g.n_images).sum())  # an image in two models counts once
-        err = _mean_error(self.models)
-        err0 = _mean_error(self.models_before_ba)
+        after, before = self.reprojection(self.models), self.reprojection(self.models_before_ba)
         v = self.averaged.virtual
         extra = {
             "input": {"kind": self.inputs.kind, "path": str(self.inputs.path)},
@@ -186,10 +198,19 @@ class Result:
             "virtual_cameras_enabled": (METHODS[self.method].virtual_cameras
                                         and builds_virtual_cameras(self.options.solver, self.calibrated)),
             "notes": self.notes,
+            # EVALUATION.md's error counts every observation of the registered cameras; the inliers' stands beside
+            "reprojection": {"all_observations": {"mean_px": after["mean_px"], "median_px": after["median_px"],
+                                                  "observations": after["observations"],
+                                                  "unprojectable": after["unprojectable"]},
+                             "inliers": {"mean_px": _mean_error(self.models),
+                                         "mean_px_before_ba": _mean_error(self.models_before_ba),
+                                         "observations": after["inliers"], "points": after["points"]},
+                             "removed": {"observations": after["observations_removed"],
+                                         "points": after["points_removed"]}},
         }
         tri = dict(self.cover.summary(), virtual_cameras=0 if v is None else int(v.n))
-        return build_report(self.method, self.calibrated, g.n_images, n_reg, err, err0, self.timings, tri,
-                            version=__version__, **extra)
+        return build_report(self.method, self.calibrated, g.n_images, n_reg, after["mean_px"], before["mean_px"],
+                            self.timings, tri, version=__version__, **extra)
 
 
 # The dataclasses a Result is made of: all that a saved result (`core.io.archive`) may name.
@@ -427,7 +448,8 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
         prior = _median_focal(m) if m.metric else None
         upgraded = 0.0 if m.metric else 0.5  # a projective model's metric upgrade, then the BA rounds
         if not m.metric:
-            m = _upgrade(m, options, cancel, _span(progress, at(0.0), at(upgraded), f"{name}: metric upgrade"))
+            m = _upgrade(m, options, cancel, _span(progress, at(0.0), at(upgraded), f"{name}: metric upgrade"),
+                         None if inputs is None else inputs.tracks)
         held = registered_images(out, m.n_images)
         if held[m.registered].all():
             notes.append(f"{name} is left out: its cameras are all in a larger model")
@@ -508,14 +530,15 @@ def _span(progress, lo: float, hi: float, what: str):
     return say
 
 
-def _upgrade(m: Model, options: PipelineOptions, cancel, progress=None) -> Model:
+def _upgrade(m: Model, options: PipelineOptions, cancel, progress=None, input_tracks: Tracks | None = None) -> Model:
     """Projective BA (when enabled), then self-calibration to a Euclidean model.
 
     The metric cameras use the constrained pinhole intrinsics (zero skew,
     square pixels) that the Euclidean BA and COLMAP's PINHOLE model keep.
     When the motion leaves the focal length undetermined (forward motion
     with little rotation is close to a critical motion), the model says so
-    in its info, and the report asks the user for a focal length.
+    in its info, and the report asks the user for a focal length. With `input_tracks`, the projective
+    BA's error is also measured over all of them (the paper's figure, EVALUATION.md's count).
     """
     P, X = m.P, np.c_[m.points, np.ones(len(m.points))]
     projective_ba = {}
@@ -525,6 +548,9 @@ def _upgrade(m: Model, options: PipelineOptions, cancel, progress=None) -> Model
         P, X = r.P, r.X_h
         projective_ba = {"mean_error_px": float(r.mean_error_after), "mean_error_inliers_px": float(r.mean_error_inliers),
                          "mean_error_before_px": float(r.mean_error_before), "iterations": int(r.iterations)}
+        if input_tracks is not None:
+            projective = replace(m, P=P, points=to_euclidean(X))
+            projective_ba["mean_error_all_observations_px"] = all_observation_errors(projective, input_tracks).mean
     up = metric_upgrade(P, m.sizes, X, tracks=m.tracks, cancel=cancel, progress=None if progress is None else
                         lambda f, msg="": progress((0.6 if options.bundle_adjustment else 0.0) + 0.4 * f, msg))
     reg = m.registered & up.registered

@@ -72,7 +72,7 @@ def test_kitti_calibrated_registers_all_and_is_accurate(kitti_runs, method):
     before = pose_errors(R, np.array([c["center_before_ba"] for c in cams]), np.ones(10, bool), Rg, Cg)
     assert after.mean_position < 0.05  # measured 0.021 m for both (KITTI's own poses are good to ~0.3 deg)
     assert before.mean_position < 0.1  # measured 0.031 (vc) and 0.030 (r4)
-    assert report["mean_reprojection_error_px"] < 0.5  # measured 0.21 px
+    assert_reprojection(report, 0.5)  # measured 0.21 px over the inliers
     # the exports open in the tools users take them to
     import pycolmap
     import pyvista
@@ -113,6 +113,16 @@ def test_the_papers_chain_alone_without_virtual_cameras(kitti_runs, tmp_path):
 
 def cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "core.cli", *map(str, args)], capture_output=True, text=True, cwd=cwd)
+
+
+def assert_reprojection(report: dict, inlier_px: float):
+    """The headline error counts every observation (EVALUATION.md); the inliers' stands beside it, with what
+    the cleaning removed, and the counts add up."""
+    r = report["reprojection"]
+    assert r["inliers"]["mean_px"] < inlier_px and r["all_observations"]["median_px"] < inlier_px
+    assert report["mean_reprojection_error_px"] == r["all_observations"]["mean_px"] >= r["inliers"]["mean_px"]
+    assert r["all_observations"]["observations"] + r["all_observations"]["unprojectable"] \
+        == r["inliers"]["observations"] + r["removed"]["observations"]
 
 
 def assert_clean_failure(proc, out: Path, code: int, words: str):
@@ -212,7 +222,7 @@ def test_kitti_uncalibrated_self_calibrates(tmp_path, frames, focal_tol):
     assert report["calibrated"] is False and report["n_registered"] == 10
     f = report["models"][0]["focal_px_median"]
     assert abs(f / 707.0912 - 1) < focal_tol
-    assert report["mean_reprojection_error_px"] < 0.5  # measured 0.20-0.21 px
+    assert_reprojection(report, 0.5)  # measured 0.20-0.21 px over the inliers
     Rg, Cg = kitti_truth([c["name"] for c in cams])
     P = np.array([c["P"] for c in cams])
     K = np.array([c["K"] for c in cams])

@@ -3,8 +3,11 @@
 For each `.mat` file: Linea VC, R4 (when `auto` finds the collection fully
 collinear) and GPSFM, the mean reprojection error after bundle adjustment and
 the time, beside the paper's values for the same dataset. The reprojection
-error is that of the projective BA (the paper's measure); the error after the
-metric upgrade and Euclidean BA is reported too.
+error is that of the projective BA (the paper's measure) over every
+observation of the registered images, as EVALUATION.md counts it; the error
+over the inliers the cleaning kept stands beside it, with how many
+observations and points were removed. The error after the metric upgrade
+and Euclidean BA is reported too, over all observations.
 """
 
 from __future__ import annotations
@@ -42,9 +45,14 @@ def run_file(path: Path, method: str, repeats: int) -> dict:
         times.append(time.perf_counter() - t0)
         n = r.inputs.graph.n_images
         best = r.models[0]
+        projective = best.info.get("projective_ba", {})
+        everything = r.reprojection([best])
         row = {"images": n, "points": int(r.inputs.tracks.n_tracks), "registered_fraction": best.n_registered / n,
-               "reprojection_px_projective": best.info.get("projective_ba", {}).get("mean_error_px", np.nan),
-               "reprojection_px": best.mean_reprojection_error(),
+               "reprojection_px_projective": projective.get("mean_error_all_observations_px", np.nan),
+               "reprojection_px_projective_inliers": projective.get("mean_error_inliers_px", np.nan),
+               "reprojection_px": everything["mean_px"], "reprojection_px_inliers": best.mean_reprojection_error(),
+               "observations": everything["observations"], "observations_removed": everything["observations_removed"],
+               "points_removed": everything["points_removed"],
                "reprojection_px_before_ba": r.models_before_ba[0].mean_reprojection_error(),
                "virtual_cameras": 0 if r.averaged.virtual is None else int(r.averaged.virtual.n),
                "triplets": int(r.cover.kept.sum())}
@@ -84,7 +92,9 @@ def main(a) -> int:
             print(f"{name} {m}: {r.get('reprojection_px_projective', r.get('error'))}", flush=True)
     cols = [("dataset", "dataset", 0), ("method", "method", 0), ("images", "images", 0), ("points", "points", 0),
             ("registered_fraction", "registered", 2), ("reprojection_px_projective", "reproj. after proj. BA (px)", 3),
-            ("paper_px", "paper (px)", 2), ("reprojection_px", "after metric BA (px)", 3), ("seconds", "time (s)", 2),
+            ("paper_px", "paper (px)", 2), ("reprojection_px_projective_inliers", "proj. BA, inliers (px)", 3),
+            ("observations_removed", "obs. removed", 0), ("points_removed", "points removed", 0),
+            ("reprojection_px", "after metric BA (px)", 3), ("seconds", "time (s)", 2),
             ("paper_s", "paper time (s)", 2), ("repeats", "repeats", 0)]
     print()
     print(markdown_table(rows, cols))

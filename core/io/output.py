@@ -123,6 +123,16 @@ def build_report(method: str, calibrated: bool, n_images: int, n_registered: int
     return report
 
 
+def reprojection_summary(report: dict) -> str:
+    """The report's reprojection errors in words: over all observations, then over the inliers BA kept."""
+    r = report["reprojection"]
+    return (f"reprojection error {report['mean_reprojection_error_px']:.3f} px over all "
+            f"{r['all_observations']['observations']} observations (median {r['all_observations']['median_px']:.3f}; "
+            f"{report['mean_reprojection_error_px_before_ba']:.3f} before BA), "
+            f"{r['inliers']['mean_px']:.3f} px over the {r['inliers']['observations']} kept "
+            f"({r['inliers']['mean_px_before_ba']:.3f} before BA)")
+
+
 def write_report(path: str | Path, report: dict) -> None:
     """report.json; refuses a dict that lacks a key of the contract."""
     missing = [k for k in REPORT_KEYS if k not in report]

@@ -10,12 +10,14 @@ or at infinity can otherwise make it thousands of pixels.
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..geometry import through_lens
 from ..model import Model
 from ..recovery.triangulate import depths, to_euclidean, triangulate
+from ..tracks import Tracks
 
 
 def observation_errors(model: Model, X: np.ndarray) -> np.ndarray:
@@ -29,6 +31,61 @@ def pixel_errors(P: np.ndarray, t, X: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         e = np.linalg.norm(x[:, :2] / x[:, 2:] - t.xy, axis=1)
     return np.where(np.isfinite(e), e, np.inf)
+
+
+@dataclass
+class AllObservations:
+    """A model's reprojection error over every observation of its registered images (EVALUATION.md), beside
+    the error over the inliers its cleaning kept, and what that cleaning removed."""
+
+    errors: np.ndarray  # (k,) pixels: each observation, in a registered image, of a track seen twice there
+    inlier_errors: np.ndarray  # the model's own observations
+    observations_removed: int
+    points_removed: int  # input tracks the model has no point for
+    unprojectable: int  # observations of a point at infinity, or of rays that meet nowhere (not in `errors`)
+
+    @property
+    def mean(self) -> float:
+        return float(self.errors.mean()) if len(self.errors) else float("nan")
+
+
+def all_observation_errors(model: Model, tracks: Tracks) -> AllObservations:
+    """Reprojection errors of `model` over all observations in `tracks` (the input's) of its registered images.
+
+    An observation the cleaning dropped is measured against its track's point in the model; a track the model
+    dropped whole is triangulated from its observations with the model's cameras. Only tracks seen by two or
+    more registered images count: one view has no point to project. A model with a lens has its tracks
+    undistorted (`Model.tracks`), so the input's pixels go through the same lens first.
+    """
+    inlier = model.reprojection_errors()
+    t = tracks.restrict_images(model.registered)
+    xy = t.xy.copy()
+    radial = model.info.get("radial")
+    if radial is not None and model.K is not None:
+        for i in np.unique(t.image):
+            seen = t.image == i
+            xy[seen] = through_lens(xy[seen], model.K[i], float(radial[i]), distort=False)
+    t = replace(t, xy=xy)
+    # an input track's point in the model, found through the (image, keypoint) of any of its observations
+    mt = model.tracks
+    stride = int(max(t.keypoint.max(initial=0), mt.keypoint.max(initial=0))) + 1
+    model_keys = mt.image.astype(np.int64) * stride + mt.keypoint
+    order = np.argsort(model_keys)
+    keys = t.image.astype(np.int64) * stride + t.keypoint
+    pos = np.minimum(np.searchsorted(model_keys[order], keys), max(len(order) - 1, 0))
+    found = model_keys[order][pos] == keys if len(order) else np.zeros(len(keys), bool)
+    point_of = -np.ones(t.n_tracks, np.int64)
+    point_of[t.track[found]] = mt.track[order[pos[found]]]
+    has = point_of >= 0
+    X = np.full((t.n_tracks, 3), np.nan)
+    X[has] = model.points[point_of[has]]
+    if not has.all():
+        Xh, _ = triangulate(model.P, t.select(~has), model.registered)
+        X[~has] = to_euclidean(Xh)
+    e = pixel_errors(model.P, t, X)
+    ok = np.isfinite(e)
+    return AllObservations(e[ok], inlier, int(len(e) - len(inlier)), int(np.count_nonzero(~has)),
+                           int(np.count_nonzero(~ok)))
 
 
 def triangulation_angles(model: Model, X: np.ndarray) -> np.ndarray:
