@@ -228,12 +228,11 @@ class SettingsPanel(QWidget):
     def options(self) -> PipelineOptions:
         """The options shown, as core's PipelineOptions. Raises InputError on an incomplete form."""
         src = self.calibration_source()
-        if src == "file":
-            if not self.calib_file.text().strip():
-                raise InputError("choose a calibration file, or pick another calibration source")
-            intrinsics = Intrinsics("file", file=self.calib_file.text().strip())
-        else:
-            intrinsics = Intrinsics(src, focal=float(self.focal.value()) if src == "focal" else None)
+        file = self.calib_file.text().strip()
+        if src == "file" and not file:
+            raise InputError("choose a calibration file, or pick another calibration source")
+        intrinsics = Intrinsics(src, file=file if src == "file" else None,
+                                focal=float(self.focal.value()) if src == "focal" else None)
         b = self._base
         features = replace(b.frontend.features, backend=self.extractor.currentData())
         frontend = replace(b.frontend, features=features, pairing=self.pairing.currentData(),

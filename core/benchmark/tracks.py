@@ -31,6 +31,15 @@ PAPER_TABLE_12 = {
 }
 
 
+COLUMNS = [("dataset", "dataset", 0), ("method", "method", 0), ("images", "images", 0), ("points", "points", 0),
+           ("registered_fraction", "registered", 2),
+           ("reprojection_px_projective", "reproj. after proj. BA, all obs. (px)", 3), ("paper_px", "paper (px)", 2),
+           ("reprojection_px_projective_inliers", "proj. BA, inliers (px)", 3),
+           ("reprojection_px", "after metric BA, all obs. (px)", 3),
+           ("observations_removed", "obs. removed (final)", 0), ("points_removed", "points removed (final)", 0),
+           ("seconds", "time (s)", 2), ("paper_s", "paper time (s)", 2), ("repeats", "repeats", 0)]
+
+
 def run_file(path: Path, method: str, repeats: int) -> dict:
     from .. import pipeline
 
@@ -90,14 +99,8 @@ def main(a) -> int:
                 r["paper_s"] = paper[2] if m in ("vc", "r4") else paper[3]
             rows.append(r)
             print(f"{name} {m}: {r.get('reprojection_px_projective', r.get('error'))}", flush=True)
-    cols = [("dataset", "dataset", 0), ("method", "method", 0), ("images", "images", 0), ("points", "points", 0),
-            ("registered_fraction", "registered", 2), ("reprojection_px_projective", "reproj. after proj. BA (px)", 3),
-            ("paper_px", "paper (px)", 2), ("reprojection_px_projective_inliers", "proj. BA, inliers (px)", 3),
-            ("observations_removed", "obs. removed", 0), ("points_removed", "points removed", 0),
-            ("reprojection_px", "after metric BA (px)", 3), ("seconds", "time (s)", 2),
-            ("paper_s", "paper time (s)", 2), ("repeats", "repeats", 0)]
     print()
-    print(markdown_table(rows, cols))
+    print(markdown_table(rows, COLUMNS))
     write_json(out / "results.json", rows)
     names = sorted({r["dataset"] for r in rows})
     series = {}
