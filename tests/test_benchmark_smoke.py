@@ -115,3 +115,15 @@ def test_photos_refuses_a_folder_that_does_not_exist(tmp_path):
     p = subprocess.run([sys.executable, "-m", "core.cli", "benchmark", "photos", str(tmp_path / "nope"), "--data", ""],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode != 0 and "not a folder" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_ratio_to_a_peer_leaves_out_what_either_side_failed():
+    """Issue 19 item 4: a mean over sub-sequences the peer failed is not set against its mean over the rest."""
+    from core.benchmark.common import ratio_where_both_succeeded
+
+    linea = [{"position_error": 1.0, "seconds": 2.0}, {"position_error": 3.0, "seconds": 4.0}, {"error": "failed"}]
+    peer = [{"position_error": 2.0, "seconds": 1.0}, {"error": "no model", "seconds": 9.0},
+            {"position_error": 5.0, "seconds": 1.0}]
+    assert ratio_where_both_succeeded(linea, peer, "position_error") == (0.5, 1)
+    assert ratio_where_both_succeeded(linea, peer, "seconds", "position_error") == (2.0, 1)
+    assert np.isnan(ratio_where_both_succeeded(linea[2:], peer[2:], "position_error")[0])

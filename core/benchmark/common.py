@@ -54,17 +54,20 @@ def write_json(path: Path, data) -> None:
     Path(path).write_text(json.dumps(plain(data), indent=2) + "\n")
 
 
-def linea_on_graph(inputs, options, truth=None, refine: bool = True) -> dict:
+def linea_on_graph(inputs, options, truth=None, refine: bool = True, cache=None) -> dict:
     """Run Linea's stages after the input stage; errors before and after BA when truth is given.
 
-    Without `refine` the run stops before BA (and before the metric upgrade of uncalibrated input),
-    and the row has no after-BA figures.
+    With `cache` (the database the front end wrote for `inputs.path`, which the peers read too), the
+    input stage runs as well, from that database: the row's time then covers the same work as a peer's
+    timed call, from the database's matches to the finished model. Without `refine` the run stops before
+    BA (and before the metric upgrade of uncalibrated input), and the row has no after-BA figures.
     """
     from .. import pipeline
 
     t0 = time.perf_counter()
     try:
-        r = pipeline.run(inputs.path, options, inputs=inputs, stop_after=None if refine else "recovery")
+        given = {} if cache is not None else {"inputs": inputs}
+        r = pipeline.run(inputs.path, options, cache=cache, stop_after=None if refine else "recovery", **given)
     except Exception as e:  # the method cannot reconstruct this input: a failed row
         return {"error": f"{type(e).__name__}: {e}", "seconds": time.perf_counter() - t0, "registered_fraction": 0.0}
     n = inputs.graph.n_images
@@ -88,6 +91,20 @@ def linea_on_graph(inputs, options, truth=None, refine: bool = True) -> dict:
         row["position_error"] = e.mean_position
         row["rotation_error_deg"] = e.mean_rotation
     return row
+
+
+def ratio_where_both_succeeded(rows: list[dict], peer_rows: list[dict], metric: str,
+                               success: str | None = None) -> tuple[float, int]:
+    """Mean of `metric` over the runs (sub-sequences) where both sides have `success` (default: `metric`),
+    divided by the peer's mean over the same runs, and how many runs that is: a failure of either side is
+    counted apart, not averaged in."""
+    ok = lambda rs, key: np.array([np.isfinite(r.get(key, np.nan)) for r in rs], bool)  # noqa: E731
+    both = ok(rows, success or metric) & ok(peer_rows, success or metric)
+    a = np.array([r.get(metric, np.nan) for r in rows], float)[both]
+    b = np.array([r.get(metric, np.nan) for r in peer_rows], float)[both]
+    if not both.any() or b.mean() == 0:
+        return float("nan"), int(both.sum())
+    return float(a.mean() / b.mean()), int(both.sum())
 
 
 def peer_row(result, truth=None) -> dict:

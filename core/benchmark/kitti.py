@@ -7,6 +7,13 @@ sub-sequence into one COLMAP database, and every method runs on that same
 database. Position errors are in metres after a similarity alignment
 (EVALUATION.md); over sub-sequences, the mean of the per-sub-sequence means
 (paper Table 1) and their median (Table 8).
+
+The comparison covers the same work on both sides: Linea's time runs from
+the database the peers read (its input stage reads it back: matches, the
+baseline screen, tracks) to the finished model; on calibrated input the
+peers hold the calibration fixed, as Linea holds a calibration file's; and
+a ratio to GLOMAP is taken over the sub-sequences where both made a model,
+with failures counted apart.
 """
 
 from __future__ import annotations
@@ -21,7 +28,8 @@ from ..evaluate import mean_of_means
 from ..frontend.run import FrontendOptions
 from ..io.images import natural_key
 from ..pipeline import Intrinsics, PipelineOptions, load_input
-from .common import linea_on_graph, markdown_table, median, peer_row, plot, with_method, write_json
+from .common import (linea_on_graph, markdown_table, median, peer_row, plot, ratio_where_both_succeeded, with_method,
+                     write_json)
 from .peers import run_peer
 
 # The paper's numbers for KITTI 06 (Tables 1 and 3): position error before BA (m), and
@@ -88,11 +96,12 @@ def main(a) -> int:
         runs = {k: [] for k in labels}
         for sub in subs:
             with subsequence_input(frames, poses, sub, base) as (inputs, truth, folder, db):
-                for m in methods:
-                    rs = [linea_on_graph(inputs, with_method(base, m), truth) for _ in range(a.repeats)]
+                for m in methods:  # from the database the peers read, input stage included
+                    rs = [linea_on_graph(inputs, with_method(base, m), truth, cache=db) for _ in range(a.repeats)]
                     runs[m].append(_merge(rs))
-                for peer in ("glomap", "colmap"):
-                    rs = [peer_row(run_peer(peer, db, folder, inputs.graph.names), truth) for _ in range(a.repeats)]
+                for peer in ("glomap", "colmap"):  # a calibration held fixed, as Linea holds it
+                    rs = [peer_row(run_peer(peer, db, folder, inputs.graph.names, refine_intrinsics=not calibrated),
+                                   truth) for _ in range(a.repeats)]
                     runs[peer].append(_merge(rs))
         rows = []
         for key, label in labels.items():
@@ -109,11 +118,12 @@ def main(a) -> int:
             if paper is not None:
                 row["paper_kitti06"] = paper
             rows.append(row)
-        glomap = next(r for r in rows if r["method"] == "GLOMAP")
-        for r in rows:
-            if r is not glomap:
-                r["error_ratio_vs_glomap"] = r["position_error"] / glomap["position_error"] if glomap["position_error"] else np.nan
-                r["time_ratio_vs_glomap"] = r["seconds"] / glomap["seconds"] if glomap["seconds"] else np.nan
+        score = "position_error"
+        for key, r in zip(labels, rows):
+            if key != "glomap":  # over the sub-sequences where both made a model
+                r["error_ratio_vs_glomap"], r["compared_with_glomap"] = ratio_where_both_succeeded(
+                    runs[key], runs["glomap"], score)
+                r["time_ratio_vs_glomap"], _ = ratio_where_both_succeeded(runs[key], runs["glomap"], "seconds", score)
         per_size[size] = rows
         cols = [("method", "method", 0), ("size", "cams", 0), ("subsequences", "subseq.", 0),
                 ("registered_fraction", "registered", 2)]
@@ -125,7 +135,7 @@ def main(a) -> int:
                      ("focal_px", "focal (px)", 1), ("position_error", "pos. after BA (m)", 3)]
         cols += [("reprojection_px", "reproj. (px)", 3), ("seconds", "time (s)", 2),
                  ("error_ratio_vs_glomap", "err / GLOMAP", 2), ("time_ratio_vs_glomap", "time / GLOMAP", 2),
-                 ("failed", "failed", 0)]
+                 ("compared_with_glomap", "both made a model", 0), ("failed", "failed", 0)]
         print(f"\n### KITTI {root.name}, {mode}, {size}-frame sub-sequences\n")
         print(markdown_table(rows, cols), flush=True)
     write_json(out / "results.json", {"mode": mode, "snippet": str(root), "sizes": per_size})

@@ -36,7 +36,7 @@ class PeerResult:
     n_observations: int = 0
 
 
-def _child(peer: str, db: str | None, images: str, names: list[str], queue, seed: int):
+def _child(peer: str, db: str | None, images: str, names: list[str], queue, seed: int, refine_intrinsics: bool):
     import pycolmap
 
     pycolmap.logging.minloglevel = 2
@@ -50,10 +50,13 @@ def _child(peer: str, db: str | None, images: str, names: list[str], queue, seed
         if peer == "glomap":
             opt = pycolmap.GlobalPipelineOptions()
             opt.random_seed = seed
+            ba = opt.mapper.bundle_adjustment
+            ba.refine_focal_length = ba.refine_extra_params = refine_intrinsics
             recs = pycolmap.global_mapping(db, images, out, opt)
         else:
             opt = pycolmap.IncrementalPipelineOptions()
             opt.random_seed = seed
+            opt.ba_refine_focal_length = opt.ba_refine_extra_params = refine_intrinsics
             recs = pycolmap.incremental_mapping(db, images, out, opt)
         seconds = time.perf_counter() - t0
         n = len(names)
@@ -86,8 +89,11 @@ def _child(peer: str, db: str | None, images: str, names: list[str], queue, seed
 
 
 def run_peer(peer: str, database: Path | None, images: Path | None, names: list[str], timeout_s: float = 600.0,
-             seed: int = 0) -> PeerResult:
+             seed: int = 0, refine_intrinsics: bool = True) -> PeerResult:
     """Run GLOMAP (`glomap`) or COLMAP incremental (`colmap`) on `database`.
+
+    `refine_intrinsics=False` holds the database's cameras fixed in the peer's bundle adjustment, as Linea
+    holds a calibration file's: comparisons on calibrated input then treat intrinsics alike.
 
     `images` may be an empty folder for synthetic scenes: the peers only read
     pixels for point colours. Without a database the peer runs end to end on
@@ -100,7 +106,7 @@ def run_peer(peer: str, database: Path | None, images: Path | None, names: list[
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     p = ctx.Process(target=_child, args=(peer, None if database is None else str(database), str(images),
-                                               list(names), q, seed))
+                                               list(names), q, seed, refine_intrinsics))
     p.start()
     res, deadline = None, time.monotonic() + timeout_s
     while res is None and time.monotonic() < deadline:
