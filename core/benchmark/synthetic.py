@@ -55,7 +55,9 @@ def compare(scene, graph, methods, peers, repeats: int, workdir: Path, seed: int
         runs = [linea_on_graph(inputs, with_method(PipelineOptions(seed=seed), method), truth) for _ in range(repeats)]
         rows.append(_summary(f"Linea {method.upper()}", runs))
     for peer in peers:
-        runs = [peer_row(run_peer(peer, db, None, graph.names, seed=seed + k), truth) for k in range(repeats)]
+        # the ground-truth K is a calibration, which Linea holds fixed: so do the peers
+        runs = [peer_row(run_peer(peer, db, None, graph.names, seed=seed + k, refine_intrinsics=False), truth)
+                for k in range(repeats)]
         rows.append(_summary({"glomap": "GLOMAP", "colmap": "COLMAP incremental"}[peer], runs))
     ref = next((r for r in rows if r["method"] == "GLOMAP"), None)
     for r in rows:
