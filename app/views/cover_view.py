@@ -223,8 +223,8 @@ class CoverView(QWidget):
     @staticmethod
     def _place_labels(nodes: list, xy: np.ndarray, first: np.ndarray) -> None:
         """Show a label where it covers no other node and no label already shown: the `first` nodes (kept
-        triplets) first, then in reading order. At the default zoom a crowded row shows every second or third label; zooming in shows
-        the rest (a label hidden for room is always in the node's tooltip)."""
+        triplets) first, then in reading order. At the default zoom a crowded row shows every second or
+        third label, and zooming in shows the rest (a hidden label is always in the node's tooltip)."""
         radius = np.array([n.radius for n in nodes])
         boxes = np.zeros((0, 4))
         order = sorted(range(len(nodes)), key=lambda i: (not first[i], xy[i, 1], xy[i, 0]))
