@@ -191,7 +191,7 @@ class SceneView(QWidget):
         else:  # core places virtual cameras in 3D only on the calibrated path
             virt = f"{v.n} virtual (not placed: uncalibrated)"
         self.panel.set_subtitle(f"{m.n_registered} cameras · {shown:,} of {len(data.points):,} points"
-                                f" · {virt} · {m.mean_reprojection_error():.2f} px")
+                                f" · {virt} · {m.mean_reprojection_error():.2f} px (inliers)")
 
     def _show_placeholder(self, on: bool):
         self._placeholder.SetVisibility(on)
