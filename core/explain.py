@@ -17,7 +17,7 @@ import numpy as np
 
 from . import pipeline
 from .evaluate import align_similarity
-from .geometry import homogeneous, rotation_angle_deg, skew
+from .geometry import camera_centre, homogeneous, rotation_angle_deg, skew
 from .graph.collinearity import triplet_epipoles
 from .graph.triplet_graph import triplets_sharing_a_pair
 from .nview import PairBlocks
@@ -66,7 +66,7 @@ def centres(model) -> np.ndarray:
     C = np.full((model.n_images, 3), np.nan)
     ids = np.flatnonzero(model.registered)
     if len(ids):
-        v = np.linalg.svd(np.asarray(model.P)[ids])[2][:, -1]  # (k, 4) null vectors
+        v = camera_centre(np.asarray(model.P)[ids])  # (k, 4)
         finite = np.abs(v[:, 3]) > 1e-12
         C[ids[finite]] = v[finite, :3] / v[finite, 3:]
     return C

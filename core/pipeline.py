@@ -162,9 +162,10 @@ class Result:
         what their cleaning removed (`refine.filtering.all_observation_errors`)."""
         parts = [all_observation_errors(m, self.inputs.tracks) for m in models]
         e = np.concatenate([p.errors for p in parts]) if parts else np.zeros(0)
+        inl = np.concatenate([p.inlier_errors for p in parts]) if parts else np.zeros(0)
         return {"mean_px": float(e.mean()) if len(e) else float("nan"),
                 "median_px": float(np.median(e)) if len(e) else float("nan"), "observations": int(len(e)),
-                "inliers": int(sum(len(p.inlier_errors) for p in parts)),
+                "inliers": int(len(inl)), "inlier_mean_px": float(inl.mean()) if len(inl) else float("nan"),
                 "points": int(sum(len(m.points) for m in models)),
                 "observations_removed": int(sum(p.observations_removed for p in parts)),
                 "points_removed": int(sum(p.points_removed for p in parts)),
@@ -202,8 +203,8 @@ class Result:
             "reprojection": {"all_observations": {"mean_px": after["mean_px"], "median_px": after["median_px"],
                                                   "observations": after["observations"],
                                                   "unprojectable": after["unprojectable"]},
-                             "inliers": {"mean_px": _mean_error(self.models),
-                                         "mean_px_before_ba": _mean_error(self.models_before_ba),
+                             "inliers": {"mean_px": after["inlier_mean_px"],
+                                         "mean_px_before_ba": before["inlier_mean_px"],
                                          "observations": after["inliers"], "points": after["points"]},
                              "removed": {"observations": after["observations_removed"],
                                          "points": after["points_removed"]}},

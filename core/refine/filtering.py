@@ -33,6 +33,17 @@ def pixel_errors(P: np.ndarray, t, X: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(e), e, np.inf)
 
 
+def pinhole_pixels(t: Tracks, K: np.ndarray | None, radial: np.ndarray | None) -> np.ndarray:
+    """The observations' pixels as a pinhole would see them: each image's through its own lens term (a copy;
+    NaN beyond the lens model's fold), or as they are without one."""
+    xy = t.xy.copy()
+    if radial is not None and K is not None:
+        for i in np.unique(t.image):  # a loop over images, not points
+            seen = t.image == i
+            xy[seen] = through_lens(xy[seen], K[i], float(radial[i]), distort=False)
+    return xy
+
+
 @dataclass
 class AllObservations:
     """A model's reprojection error over every observation of its registered images (EVALUATION.md), beside
@@ -59,13 +70,7 @@ def all_observation_errors(model: Model, tracks: Tracks) -> AllObservations:
     """
     inlier = model.reprojection_errors()
     t = tracks.restrict_images(model.registered)
-    xy = t.xy.copy()
-    radial = model.info.get("radial")
-    if radial is not None and model.K is not None:
-        for i in np.unique(t.image):
-            seen = t.image == i
-            xy[seen] = through_lens(xy[seen], model.K[i], float(radial[i]), distort=False)
-    t = replace(t, xy=xy)
+    t = replace(t, xy=pinhole_pixels(t, model.K, model.info.get("radial")))
     # an input track's point in the model, found through the (image, keypoint) of any of its observations
     mt = model.tracks
     stride = int(max(t.keypoint.max(initial=0), mt.keypoint.max(initial=0))) + 1

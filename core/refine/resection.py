@@ -25,7 +25,7 @@ from ..tracks import Tracks
 from ..viewgraph import ViewGraph
 from ..model import Model
 from ..recovery.triangulate import to_euclidean, triangulate
-from .filtering import clean
+from .filtering import clean, pinhole_pixels
 
 MIN_INLIERS = 30  # COLMAP's abs_pose_min_num_inliers
 MIN_INLIER_RATIO = 0.25  # COLMAP's abs_pose_min_inlier_ratio
@@ -155,11 +155,7 @@ def _with_cameras(model: Model, new: list, graph: ViewGraph, tracks: Tracks) -> 
     if radial is not None:
         info["radial"] = radial
     t = tracks.restrict_images(registered, min_length=2)
-    xy = t.xy.copy()
-    if radial is not None:  # the model's observations are as a pinhole would see them
-        for i in idx:  # a loop over images, not points
-            o = t.image == i
-            xy[o] = through_lens(xy[o], K[i], radial[i], distort=False)
+    xy = pinhole_pixels(t, K, radial)  # the model's observations are as a pinhole would see them
     ok = np.all(np.isfinite(xy), axis=1)  # beyond the lens model's fold
     t = Tracks(t.track[ok], t.image[ok], t.keypoint[ok], xy[ok], t.n_tracks)
     X = to_euclidean(triangulate(P, t, registered)[0])
