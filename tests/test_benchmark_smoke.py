@@ -35,7 +35,7 @@ def test_synthetic_with_glomap(tmp_path):
     out = bench("synthetic", "--scenes", "kitti", "--sizes", 20, "--repeats", 1, "--out", tmp_path)
     r = json.loads((tmp_path / "results.json").read_text())
     methods = [row["method"] for row in r["scenes"]["kitti"]["rows"]]
-    assert methods == ["Linea VC", "Linea R4", "Linea GESFM", "GLOMAP"]
+    assert methods == ["Linea VC", "Linea R4", "Linea GESFM", "GLOMAP", "Theia"]
     assert [row["method"] for row in r["scaling"]] == ["Linea VC", "GLOMAP"]
     assert (tmp_path / "scaling_time.png").stat().st_size > 1000
     assert "err / GLOMAP" in out
@@ -46,7 +46,7 @@ def test_kitti_one_short_subsequence(tmp_path):
     bench("kitti", data_path("kitti06_frames000-050"), "--sizes", 5, "--max-subsequences", 1, "--repeats", 1,
           "--out", tmp_path)
     text = (tmp_path / "results.json").read_text()
-    for method in ("Linea VC", "Linea R4", "GLOMAP", "COLMAP incremental"):
+    for method in ("Linea VC", "Linea R4", "GLOMAP", "COLMAP incremental", "Theia"):
         assert method in text
 
 

@@ -1,4 +1,4 @@
-"""`linea benchmark kitti SNIPPET_DIR`: Linea VC and R4 against GLOMAP and COLMAP on real KITTI frames.
+"""`linea benchmark kitti SNIPPET_DIR`: Linea VC and R4 against GLOMAP, COLMAP and Theia on real KITTI frames.
 
 The snippet folder is laid out like ../shared/data/kitti06_frames000-050
 (calib.txt, poses.txt, image_l/). Its frames are split into non-overlapping
@@ -30,7 +30,7 @@ from ..io.images import natural_key
 from ..pipeline import Intrinsics, PipelineOptions, load_input
 from .common import (linea_on_graph, markdown_table, median, peer_row, plot, ratio_where_both_succeeded, with_method,
                      write_json)
-from .peers import run_peer
+from .peers import LABELS, PEERS, run_peer
 
 # The paper's numbers for KITTI 06 (Tables 1 and 3): position error before BA (m), and
 # the uncalibrated reprojection error after BA (px), per sub-sequence size.
@@ -66,7 +66,7 @@ def subsequence_input(frames: list[Path], poses: np.ndarray, sub: range, options
 
 
 def add_parser(sub):
-    p = sub.add_parser("kitti", help="KITTI sub-sequences: Linea VC and R4 against GLOMAP and COLMAP incremental")
+    p = sub.add_parser("kitti", help="KITTI sub-sequences: Linea VC and R4 against GLOMAP, COLMAP incremental and Theia")
     p.add_argument("snippet", help="folder with calib.txt, poses.txt and image_l/")
     p.add_argument("--sizes", type=int, nargs="+", default=[5, 10, 20])
     p.add_argument("--uncalibrated", action="store_true", help="withhold the calibration from every method")
@@ -87,7 +87,7 @@ def main(a) -> int:
     base = PipelineOptions(intrinsics=Intrinsics("file", file=str(root / "calib.txt")) if calibrated else Intrinsics("none"),
                            frontend=FrontendOptions(threads=a.threads))
     methods = ["vc", "r4"]
-    labels = {"vc": "Linea VC", "r4": "Linea R4", "glomap": "GLOMAP", "colmap": "COLMAP incremental"}
+    labels = {"vc": "Linea VC", "r4": "Linea R4", **LABELS}
     per_size = {}
     for size in a.sizes:
         subs = subsequences(len(frames), size)
@@ -99,7 +99,7 @@ def main(a) -> int:
                 for m in methods:  # from the database the peers read, input stage included
                     rs = [linea_on_graph(inputs, with_method(base, m), truth, cache=db) for _ in range(a.repeats)]
                     runs[m].append(_merge(rs))
-                for peer in ("glomap", "colmap"):  # a calibration held fixed, as Linea holds it
+                for peer in PEERS:  # a calibration held fixed, as Linea holds it
                     rs = [peer_row(run_peer(peer, db, folder, inputs.graph.names, refine_intrinsics=not calibrated),
                                    truth) for _ in range(a.repeats)]
                     runs[peer].append(_merge(rs))

@@ -1,4 +1,4 @@
-"""`linea benchmark synthetic`: Linea against GLOMAP (and COLMAP) on the same synthetic matches.
+"""`linea benchmark synthetic`: Linea against GLOMAP, Theia (and COLMAP) on the same synthetic matches.
 
 Scenes (all with known ground truth):
 - mixed: a collinear run of 10 cameras joined to a general-position group of 10;
@@ -22,7 +22,7 @@ from ..pipeline import Inputs, PipelineOptions
 from ..synthetic import MeasureOptions, SceneOptions, make_scene, measure
 from .averaging import straightest_window
 from .common import linea_on_graph, markdown_table, median, peer_row, plot, with_method, write_json
-from .peers import run_peer
+from .peers import LABELS, PEERS, run_peer
 
 SCENES = {
     "mixed": dict(scene=dict(layout="mixed", n_cameras=20, n_points=2000), noise=0.5, outliers=0.1),
@@ -58,7 +58,7 @@ def compare(scene, graph, methods, peers, repeats: int, workdir: Path, seed: int
         # the ground-truth K is a calibration, which Linea holds fixed: so do the peers
         runs = [peer_row(run_peer(peer, db, None, graph.names, seed=seed + k, refine_intrinsics=False), truth)
                 for k in range(repeats)]
-        rows.append(_summary({"glomap": "GLOMAP", "colmap": "COLMAP incremental"}[peer], runs))
+        rows.append(_summary(LABELS[peer], runs))
     ref = next((r for r in rows if r["method"] == "GLOMAP"), None)
     for r in rows:
         if ref is not None and r is not ref:
@@ -117,7 +117,7 @@ def main(a) -> int:
         cfg = SCENES[name]
         scene, graph = prepare(dict(cfg["scene"]), cfg["noise"], cfg["outliers"], a.seed)
         methods = ["vc", "r4", "gesfm"]
-        peers = ["glomap", "colmap"] if name == "stress" else ["glomap"]
+        peers = list(PEERS) if name == "stress" else ["glomap", "theia"]
         with tempfile.TemporaryDirectory() as tmp:
             rows = compare(scene, graph, methods, peers, a.repeats, Path(tmp), a.seed)
         base = float(np.linalg.norm(np.diff(scene.C, axis=0), axis=1).mean())
