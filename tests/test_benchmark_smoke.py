@@ -26,8 +26,13 @@ def bench(*args):
 def test_averaging(tmp_path):
     out = bench("averaging", "--sizes", 20, "--methods", "r4", "--repeats", 1, "--json", tmp_path / "a.json")
     rows = json.loads((tmp_path / "a.json").read_text())
-    assert len(rows) == 1 and rows[0]["n"] == 20 and rows[0]["method"] == "r4"
-    assert "| r4 | 20 |" in out
+    assert [(r["n"], r["method"], r["calibrated"]) for r in rows] == [(20, "r4", True), (20, "r4", False)]
+    assert rows[0]["mean_position_error_m"] < 0.05 and rows[1]["mean_reprojection_error_px"] < 5.0
+    for r in rows:  # the total covers all of recovery, the models' centres and points included
+        t = r["time_s"]
+        assert r["averaging_and_recovery_s"] == pytest.approx(t["virtual"] + t["admm"] + t["recovery"])
+        assert t["recovery"] == pytest.approx(t["triplets"] + t["stitching"] + t["models"])
+    assert "| calibrated | r4 | 20 |" in out and "| uncalibrated | r4 | 20 |" in out and "importing the solver" in out
 
 
 @pytest.mark.slow

@@ -2,8 +2,13 @@
 
 Cameras sit on the straightest stretch of a real KITTI trajectory of each
 length (chosen by the smallest lateral spread), with facade and ground
-points, 0.5 px noise and RANSAC-estimated tensors. Reports the triplet count,
-ADMM iterations, wall time per stage and the position error before BA.
+points, 0.5 px noise and RANSAC-estimated tensors, calibrated (E) and
+uncalibrated (F). Reports the triplet count, ADMM iterations, wall time per
+stage and the error before BA: positions calibrated, the model's
+reprojection error uncalibrated. "avg+rec" is everything from the cover to
+the models (virtual cameras, the ADMM, and all of `recover_models`: the
+triplets' cameras, stitching, each model's centre re-solve and points); the
+cover and the import of the modules are timed apart.
 """
 
 from __future__ import annotations
@@ -45,7 +50,9 @@ def make_input(n: int, calibrated: bool = True, seed: int = 0, noise: float = 0.
 
 
 def run_size(data, method: str) -> dict:
+    """One timed run of the solver's chain on `data`: cover, virtual cameras, ADMM, and recover_models whole."""
     from ..graph.cover import build_cover
+    from ..refine.filtering import observation_errors
     from ..solver import SolverOptions, add_virtual_cameras, average_tensors, recover_models
 
     scene, graph, tracks, (seq, start) = data
@@ -58,30 +65,49 @@ def run_size(data, method: str) -> dict:
     t["cover"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     virtual = add_virtual_cameras(graph, tracks, cover, calibrated, options) if method == "vc" else None
+    t["virtual"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     avg = average_tensors(graph, cover, virtual, options)
-    t["averaging"] = time.perf_counter() - t0
+    t["admm"] = time.perf_counter() - t0
     stages = {}
     t0 = time.perf_counter()
     models = recover_models(graph, tracks, avg, options, timings=stages)
-    t["recovery"] = stages.get("recovery", 0.0)
+    t["recovery"] = time.perf_counter() - t0  # all of it: triplets, stitching, each model's centres and points
+    t["triplets"] = stages.get("recovery", 0.0)
     t["stitching"] = stages.get("stitching", 0.0)
-    t["triangulation"] = time.perf_counter() - t0 - t["recovery"] - t["stitching"]
+    t["models"] = t["recovery"] - t["triplets"] - t["stitching"]
     m = models[0] if models else None
     err = pose_errors(m.R, m.C, m.registered, scene.R, scene.C) if m is not None and m.metric else None
+    reprojection = float(np.mean(observation_errors(m, m.points))) if m is not None and len(m.points) else None
     base = float(np.linalg.norm(np.diff(scene.C, axis=0), axis=1).mean())
     return {
-        "n": n, "method": method, "kitti_sequence": seq, "kitti_start": start, "pairs": int(len(graph.pairs)),
-        "triplets": int(len(avg.triplets)), "virtual_cameras": 0 if virtual is None else int(virtual.n),
+        "n": n, "method": method, "calibrated": bool(calibrated), "kitti_sequence": seq, "kitti_start": start,
+        "pairs": int(len(graph.pairs)), "triplets": int(len(avg.triplets)),
+        "virtual_cameras": 0 if virtual is None else int(virtual.n),
         "iterations": int(avg.result.iterations), "converged": bool(avg.result.converged),
         "time_s": t, "registered": 0 if m is None else int(m.n_registered),
-        "mean_position_error_m": None if err is None else err.mean_position, "mean_baseline_m": base,
+        "mean_position_error_m": None if err is None else err.mean_position,
+        "mean_reprojection_error_px": reprojection, "mean_baseline_m": base,
     }
+
+
+def import_seconds(repeats: int = 3) -> float:
+    """Median wall time of a fresh interpreter importing the solver's chain (paid once per run)."""
+    import subprocess
+    import sys
+
+    code = ("import time; t = time.perf_counter(); import core.solver, core.graph.cover; "
+            "print(time.perf_counter() - t)")
+    runs = [float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+            for _ in range(repeats)]
+    return float(np.median(runs))
 
 
 def add_parser(sub):
     p = sub.add_parser("averaging", help="averaging + recovery time and error against the number of cameras")
-    p.add_argument("--sizes", type=int, nargs="+", default=[20, 100, 500, 2000])
+    p.add_argument("--sizes", type=int, nargs="+", default=[20, 100, 500])
     p.add_argument("--methods", nargs="+", default=["r4", "vc"], choices=["r4", "vc", "gesfm"])
+    p.add_argument("--modes", nargs="+", default=["calibrated", "uncalibrated"], choices=["calibrated", "uncalibrated"])
     p.add_argument("--repeats", type=int, default=3, help="timing repeats; the table shows medians")
     p.add_argument("--json", help="also write every number to this file")
     p.set_defaults(func=main)
@@ -90,21 +116,32 @@ def add_parser(sub):
 
 def main(a) -> int:
     rows = []
-    print("| method | n | triplets | virtual | ADMM iters | cover s | averaging s | recovery s | stitching s | "
-          "avg+rec s | registered | pos. error before BA (m) | mean baseline (m) |")
+    print(f"importing the solver: {import_seconds():.2f} s (median of 3 fresh interpreters; not in the table)\n")
+    print("| mode | method | n | triplets | virtual | ADMM iters | cover s | virtual cams s | ADMM s | recovery s "
+          "(triplets / stitching / models) | avg+rec s | registered | error before BA |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    inputs = {n: make_input(n) for n in a.sizes}
-    for method in a.methods:
-        for n in a.sizes:
-            runs = [run_size(inputs[n], method) for _ in range(a.repeats)]
-            med = {k: float(np.median([r["time_s"][k] for r in runs])) for k in runs[0]["time_s"]}
-            r = dict(runs[0], time_s_median=med, repeats=a.repeats)
-            rows.append(r)
-            e = r["mean_position_error_m"]
-            print(f"| {method} | {n} | {r['triplets']} | {r['virtual_cameras']} | {r['iterations']} | {med['cover']:.3f} | "
-                  f"{med['averaging']:.3f} | {med['recovery']:.3f} | {med['stitching']:.3f} | "
-                  f"{med['averaging'] + med['recovery'] + med['stitching']:.3f} | {r['registered']}/{n} | "
-                  f"{'-' if e is None else f'{e:.3f}'} | {r['mean_baseline_m']:.2f} |", flush=True)
+    for mode in a.modes:
+        calibrated = mode == "calibrated"
+        inputs = {n: make_input(n, calibrated=calibrated) for n in a.sizes}
+        for method in a.methods:
+            for n in a.sizes:
+                runs = [run_size(inputs[n], method) for _ in range(a.repeats)]
+                med = {k: float(np.median([r["time_s"][k] for r in runs])) for k in runs[0]["time_s"]}
+                total = float(np.median([r["time_s"]["virtual"] + r["time_s"]["admm"] + r["time_s"]["recovery"]
+                                         for r in runs]))
+                r = dict(runs[0], time_s_median=med, averaging_and_recovery_s=total, repeats=a.repeats)
+                rows.append(r)
+                if calibrated:
+                    e = r["mean_position_error_m"]
+                    quality = "-" if e is None else f"{e:.3f} m (baseline {r['mean_baseline_m']:.2f})"
+                else:
+                    e = r["mean_reprojection_error_px"]
+                    quality = "-" if e is None else f"{e:.2f} px"
+                iters = f"{r['iterations']}" + ("" if r["converged"] else " (cap)")
+                print(f"| {mode} | {method} | {n} | {r['triplets']} | {r['virtual_cameras']} | {iters} | "
+                      f"{med['cover']:.3f} | {med['virtual']:.3f} | {med['admm']:.3f} | {med['recovery']:.3f} "
+                      f"({med['triplets']:.3f} / {med['stitching']:.3f} / {med['models']:.3f}) | {total:.3f} | "
+                      f"{r['registered']}/{n} | {quality} |", flush=True)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rows, f, indent=2)
