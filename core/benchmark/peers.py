@@ -119,13 +119,28 @@ def _theia(peer: str, db: str | None, images: str, names: list[str], seed: int, 
     from ..io.colmap_db import read_database
 
     c = read_database(db)
-    n = len(names)
-    index = {nm: i for i, nm in enumerate(names)}
-    if sorted(index) != sorted(c.names):
+    if sorted(names) != sorted(c.names):
         raise ValueError("the database's images are not the benchmark's")
+    threads = os.cpu_count() or 1
     t0 = time.perf_counter()
-    recon, graph, builder = pt.sfm.Reconstruction(), pt.sfm.ViewGraph(), pt.sfm.TrackBuilder(2, 1000)
-    priors, ids = [], []
+    recon, priors, ids = _theia_views(pt, c)
+    graph, builder = pt.sfm.ViewGraph(), pt.sfm.TrackBuilder(2, 10_000)  # every track of two views or more
+    pt.sfm.BulkAddViewGraphEdgesAndCorrespondences(graph, builder, *_theia_edges(pt, c, priors, ids, threads))
+    builder.BuildTracks(recon)
+    opt = pt.sfm.ReconstructionEstimatorOptions()
+    opt.num_threads = threads
+    fixed = bool(c.prior_focal.all()) and not refine_intrinsics
+    opt.intrinsics_to_optimize = pt.sfm.OptimizeIntrinsicsType.NONE if fixed else pt.sfm.OptimizeIntrinsicsType.FOCAL_LENGTH
+    summary = pt.sfm.GlobalReconstructionEstimator(opt).Estimate(graph, recon)
+    seconds = time.perf_counter() - t0
+    if not summary.success:
+        return _empty(peer, len(names), f"Theia: {summary.message.strip()}", seconds)
+    return _theia_result(peer, recon, dict(zip(c.names, ids)), names, seconds)
+
+
+def _theia_views(pt, c):
+    """A Theia reconstruction with one view per image, its intrinsics prior set where the focal length is trusted."""
+    recon, priors, ids = pt.sfm.Reconstruction(), [], []
     for i, nm in enumerate(c.names):
         ids.append(recon.AddView(nm, 0, float(i)))
         p = pt.sfm.CameraIntrinsicsPrior()
@@ -140,12 +155,20 @@ def _theia(peer: str, db: str | None, images: str, names: list[str], seed: int, 
         recon.MutableView(ids[-1]).SetCameraIntrinsicsPrior(p)
         priors.append(p)
     pt.sfm.SetCameraIntrinsicsFromPriors(recon)
-    # Theia's two-view estimator in bulk, over the pairs of each pair of distinct cameras
+    return recon, priors, ids
+
+
+def _theia_edges(pt, c, priors, ids, threads: int):
+    """Theia's two-view estimates on each stored pair's inliers, in bulk per pair of distinct cameras.
+
+    Returns the view-graph edges and their inlier points as
+    BulkAddViewGraphEdgesAndCorrespondences takes them.
+    """
     camera = [(c.prior_focal[i], *c.sizes[i], *c.K[i].ravel()) for i in range(len(c.names))]
     groups = {}
     for (a, b), (m, *_) in sorted(c.geometries.items()):
         groups.setdefault((camera[a], camera[b]), []).append((a, b, m))
-    infos, first, second, pts_i, pts_j = [], [], [], [], []
+    first, second, infos, pts_i, pts_j = [], [], [], [], []
     for pairs in groups.values():
         xa = [c.keypoints[a][m[:, 0]] for a, _, m in pairs]
         xb = [c.keypoints[b][m[:, 1]] for _, b, m in pairs]
@@ -153,7 +176,7 @@ def _theia(peer: str, db: str | None, images: str, names: list[str], seed: int, 
         a0, b0, _ = pairs[0]
         out = pt.sfm.BulkEstimateTwoViewInfo(offsets, np.concatenate(xa).astype(np.float32),
                                              np.concatenate(xb).astype(np.float32), priors[a0], priors[b0],
-                                             pt.sfm.EstimateTwoViewInfoOptions(), 2)
+                                             pt.sfm.EstimateTwoViewInfoOptions(), threads)
         for k, (a, b, _) in enumerate(pairs):
             inliers = out["inlier_indices"][out["inlier_offsets"][k]:out["inlier_offsets"][k + 1]]
             if not out["success"][k] or len(inliers) == 0:
@@ -161,33 +184,28 @@ def _theia(peer: str, db: str | None, images: str, names: list[str], seed: int, 
             info = pt.sfm.TwoViewInfo()
             info.rotation_2, info.position_2 = out["orientations"][k], out["positions"][k]
             info.num_verified_matches = len(inliers)
-            infos.append(info)
             first.append(ids[a])
             second.append(ids[b])
+            infos.append(info)
             pts_i.append(xa[k][inliers].astype(float))
             pts_j.append(xb[k][inliers].astype(float))
-    pt.sfm.BulkAddViewGraphEdgesAndCorrespondences(graph, builder, first, second, infos, pts_i, pts_j)
-    builder.BuildTracks(recon)
-    opt = pt.sfm.ReconstructionEstimatorOptions()
-    opt.num_threads = 2
-    fixed = bool(c.prior_focal.all()) and not refine_intrinsics
-    opt.intrinsics_to_optimize = pt.sfm.OptimizeIntrinsicsType.NONE if fixed else pt.sfm.OptimizeIntrinsicsType.FOCAL_LENGTH
-    summary = pt.sfm.GlobalReconstructionEstimator(opt).Estimate(graph, recon)
-    seconds = time.perf_counter() - t0
-    if not summary.success:
-        return _empty(peer, n, f"Theia: {summary.message.strip()}", seconds)
-    res = _empty(peer, n, None, seconds)
+    return first, second, infos, pts_i, pts_j
+
+
+def _theia_result(peer: str, recon, view_of: dict, names: list[str], seconds: float) -> PeerResult:
+    """The estimated views in the benchmark's image order, and the mean reprojection error of the estimated tracks."""
+    res = _empty(peer, len(names), None, seconds)
     res.n_models = 1
-    estimated = {}
-    for nm, vid in zip(c.names, ids):
-        view = recon.View(vid)
+    P = {}
+    for i, nm in enumerate(names):
+        view = recon.View(view_of[nm])
         if not view.IsEstimated():
             continue
-        i, cam = index[nm], view.Camera()
+        cam = view.Camera()
         res.R[i], res.C[i] = cam.GetOrientationAsRotationMatrix(), cam.GetPosition()
         res.focal[i] = cam.FocalLength()
         res.registered[i] = True
-        estimated[vid] = cam.GetCalibrationMatrix() @ res.R[i] @ np.c_[np.eye(3), -res.C[i]]
+        P[view_of[nm]] = cam.GetCalibrationMatrix() @ res.R[i] @ np.c_[np.eye(3), -res.C[i]]
     errors = []
     for tid in recon.TrackIds():
         track = recon.Track(tid)
@@ -195,8 +213,8 @@ def _theia(peer: str, db: str | None, images: str, names: list[str], seed: int, 
             continue
         res.n_points += 1
         for vid in track.ViewIds():
-            if vid in estimated:
-                y = estimated[vid] @ track.Point()
+            if vid in P:
+                y = P[vid] @ track.Point()
                 errors.append(np.linalg.norm(y[:2] / y[2] - recon.View(vid).GetFeature(tid).point))
     res.n_observations = len(errors)
     res.mean_reprojection_error_px = float(np.mean(errors)) if errors else float("nan")
