@@ -52,7 +52,6 @@ def make_input(n: int, calibrated: bool = True, seed: int = 0, noise: float = 0.
 def run_size(data, method: str) -> dict:
     """One timed run of the solver's chain on `data`: cover, virtual cameras, ADMM, and recover_models whole."""
     from ..graph.cover import build_cover
-    from ..refine.filtering import observation_errors
     from ..solver import SolverOptions, add_virtual_cameras, average_tensors, recover_models
 
     scene, graph, tracks, (seq, start) = data
@@ -78,7 +77,7 @@ def run_size(data, method: str) -> dict:
     t["models"] = t["recovery"] - t["triplets"] - t["stitching"]
     m = models[0] if models else None
     err = pose_errors(m.R, m.C, m.registered, scene.R, scene.C) if m is not None and m.metric else None
-    reprojection = float(np.mean(observation_errors(m, m.points))) if m is not None and len(m.points) else None
+    reprojection = m.mean_reprojection_error() if m is not None and len(m.points) else None
     base = float(np.linalg.norm(np.diff(scene.C, axis=0), axis=1).mean())
     return {
         "n": n, "method": method, "calibrated": bool(calibrated), "kitti_sequence": seq, "kitti_start": start,
