@@ -31,6 +31,12 @@ LOSSES = ("cauchy", "huber", "soft_l1", "trivial")
 SCHUR_MEMORY_BYTES = 2 * 1024 ** 3
 MAX_DIRECT_SOLVER_IMAGES = int(np.sqrt(SCHUR_MEMORY_BYTES / 8.0) // 6)  # 2730
 
+# Ceres stops when an iteration lowers the cost by less than this fraction: its own default, 1e-6 (GLOMAP's
+# global BA uses 1e-5). A relative change of 1e-6 in the squared error moves the RMS error by 5e-7 of
+# itself, far below what any pixel figure shows. It was 1e-8: on the Golden Statue and Sphinx track files
+# the iterations past 1e-6 took 3.3 and 1.7 times the time and left the mean error within 4e-5 px.
+FUNCTION_TOLERANCE = 1e-6
+
 
 def _run_cancellable(solve, token, cancel) -> None:
     """Run Ceres on a worker thread so that the caller stays able to stop it.
@@ -109,7 +115,7 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
     options.ceres.loss_function_scale = float(loss_scale_px)
     options.ceres.solver_options.max_num_iterations = int(max_iterations)
     options.ceres.solver_options.num_threads = int(num_threads)
-    options.ceres.solver_options.function_tolerance = 1e-8
+    options.ceres.solver_options.function_tolerance = FUNCTION_TOLERANCE
     options.ceres.max_num_images_direct_sparse_cpu_solver = MAX_DIRECT_SOLVER_IMAGES
 
     before = model.mean_reprojection_error()
