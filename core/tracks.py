@@ -155,7 +155,10 @@ def triplet_correspondences(tracks: Tracks, triplets: np.ndarray, max_per_triple
     first_obs_by_image = np.searchsorted(skey, np.arange(t.max() + 2 if len(t) else 1, dtype=np.int64) * T)
     starts = first_obs_by_image[t[:, 0]]
     ends = first_obs_by_image[t[:, 0] + 1]
-    counts = ends - starts
+    # a triplet with an image that has no observations (a virtual camera's) has no candidates: on
+    # Golden Statue's 733 triplets, 537 of them virtual, they were 88 % of the lookups
+    seen = np.diff(first_obs_by_image) > 0
+    counts = np.where(seen[t].all(axis=1), ends - starts, 0)
     owner = np.repeat(np.arange(len(t)), counts)
     pos = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(starts, counts)
     obs_a = order[pos]
@@ -174,10 +177,12 @@ def triplet_correspondences(tracks: Tracks, triplets: np.ndarray, max_per_triple
     if max_per_triplet and len(owner):
         rng = np.random.default_rng(seed)
         r = rng.random(len(owner))
-        o = np.lexsort((r, owner))
+        # owner is sorted and r < 1, so one sort of owner + r orders each triplet's matches by r (4.6 times
+        # faster than lexsort on Golden Statue's 3.7 million)
+        o = np.argsort(owner + r, kind="stable")
         owner, obs = owner[o], obs[o]
-        first = np.searchsorted(owner, owner, side="left")
-        keep = (np.arange(len(owner)) - first) < max_per_triplet
+        size = np.bincount(owner, minlength=len(t))
+        keep = np.arange(len(owner)) - np.repeat(np.cumsum(size) - size, size) < max_per_triplet
         owner, obs = owner[keep], obs[keep]
     return owner, obs
 

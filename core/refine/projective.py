@@ -631,24 +631,33 @@ class _ProjectiveModel:
         x, z = self._project(Pn, Xn)
         return (x[:, :2] / z[:, None] - self.xn) * self.k[:, None]
 
-    def linearise(self, state):
+    def _linearise_projection(self, state):
+        """Residuals e, d(pixels)/d(projected x) A (m, 2, 3), and each observation's camera and point."""
         Pn, Xn = state
-        cam, pt = self.cam, self.pt
-        Pk, Xk = Pn[cam], Xn[pt]
         x, z = self._project(Pn, Xn)
         uv = x[:, :2] / z[:, None]
         e = (uv - self.xn) * self.k[:, None]
-        m = len(cam)
-        A = np.zeros((m, 2, 3))
+        A = np.zeros((len(self.cam), 2, 3))
         f = self.k / z
         A[:, 0, 0] = f
         A[:, 1, 1] = f
         A[:, :, 2] = -uv * f[:, None]
+        return e, A, Pn[self.cam], Xn[self.pt]
+
+    def linearise(self, state):
+        e, A, Pk, Xk = self._linearise_projection(state)
         # d(pi)/d vec(P) (row-major) = A kron X^T
-        Gc = (A[:, :, :, None] * Xk[:, None, None, :]).reshape(m, 2, 12)
-        Jc = tangent_jacobian(Gc, self.uP[cam])
-        Jp = tangent_jacobian(np.einsum("kri,kij->krj", A, Pk), self.uX[pt])
-        return e, Jc, Jp
+        Gc = (A[:, :, :, None] * Xk[:, None, None, :]).reshape(len(A), 2, 12)
+        Jc = tangent_jacobian(Gc, self.uP[self.cam])
+        return e, Jc, self._point_jacobian(A, Pk)
+
+    def linearise_points(self, state):
+        """Residuals and point Jacobians only, for adjusting the points against fixed cameras."""
+        e, A, Pk, _ = self._linearise_projection(state)
+        return e, self._point_jacobian(A, Pk)
+
+    def _point_jacobian(self, A, Pk):
+        return tangent_jacobian(A @ Pk, self.uX[self.pt])
 
     def retract(self, state, dc, dp):
         Pn, Xn = state
@@ -700,8 +709,8 @@ def refine_points(Pn: np.ndarray, Xn: np.ndarray, cam: np.ndarray, pt: np.ndarra
 
     state = (Pn, Xn)
     for _ in range(iterations):
-        model.set_bases(state)
-        e, _Jc, Jp = model.linearise(state)
+        model.uX = householder_to_last(state[1])
+        e, Jp = model.linearise_points(state)
         cost = per_point_cost(e)
         w = _huber_weights(e, huber)
         Jpw = Jp * w[:, None, None]
@@ -710,10 +719,10 @@ def refine_points(Pn: np.ndarray, Xn: np.ndarray, cam: np.ndarray, pt: np.ndarra
         D = np.maximum(np.diagonal(V, axis1=1, axis2=2), 1e-12 * max(float(V.max()), 1e-300))
         A = V + lam[:, None, None] * D[:, :, None] * np.eye(3)
         dp = -np.linalg.solve(A, g[:, :, None])[:, :, 0]
-        new = model.retract(state, np.zeros((len(Pn), 11)), dp)
-        new_cost = per_point_cost(model.evaluate(new))
+        moved = _unit(state[1] + tangent_step(model.uX, dp), 1)
+        new_cost = per_point_cost(model.evaluate((Pn, moved)))
         ok = np.isfinite(new_cost) & (new_cost < cost)
-        X_new = np.where(ok[:, None], new[1], state[1])
+        X_new = np.where(ok[:, None], moved, state[1])
         lam = np.where(ok, lam / 3.0, lam * 4.0)
         state = (Pn, X_new)
         if np.all(np.abs(cost - np.where(ok, new_cost, cost)) <= 1e-10 * np.maximum(cost, 1e-300)):

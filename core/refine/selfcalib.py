@@ -741,8 +741,11 @@ def _joint(frame, P, reg_idx, sizes, Xh, cam, pt, xy, pts, Rg, Cg, th, free, pri
     f_sig = o.focal_prior_sigma * f_alg if use_fp else 1e6
     pri = (f_sig,) + (prior if prior is not None else (1e6,) * len(free))
     mean = (f_alg if use_fp else th[0],) + (0.0,) * len(free)
+    # the relative tolerance of the grid's adjustments and of Ceres's BA, which refines all of this again:
+    # 1e-7 took 21 / 34 iterations on Golden Statue / Sphinx where 1e-6 took 13 / 18, to the same cost
+    # within 1e-6 of itself
     Rb, Cb, Xb, th, cost, rep = euclidean_adjust(sizes[reg_idx], th, Rg, Cg, X0, cam, pt, xy, (0,) + free, pri,
-                                                 o.huber_px, 2 * o.ba_iterations, tolerance=1e-7, prior_mean=mean)
+                                                 o.huber_px, 2 * o.ba_iterations, tolerance=1e-6, prior_mean=mean)
     f = float(th[0])
     K = probe_all.K(th)
     # the adjustment moved the gauge a little: back to the canonical frame

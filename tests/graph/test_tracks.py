@@ -4,7 +4,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from core.tracks import Tracks, build_tracks
+from core.tracks import Tracks, build_tracks, triplet_correspondences
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 
 
@@ -76,3 +76,49 @@ def test_thinned_tracks_keep_their_ends_and_spread_the_rest_evenly():
     long = t.image[t.track == 3]
     assert long[0] == 0 and long[-1] == 70 and np.ptp(np.diff(long)) <= 1  # ends kept, even steps
     assert np.array_equal(t.image[t.track == 1], np.arange(10))  # short enough: untouched
+
+
+def _random_tracks(rng, n_images=6, n_tracks=400):
+    """Tracks seen in random subsets of the images (2 or more each)."""
+    track, image = [], []
+    for k in range(n_tracks):
+        views = np.sort(rng.choice(n_images, size=rng.integers(2, n_images + 1), replace=False))
+        track += [k] * len(views)
+        image += views.tolist()
+    track, image = np.array(track), np.array(image)
+    return Tracks(track, image, np.arange(len(track)), rng.random((len(track), 2)), n_tracks)
+
+
+def test_triplet_correspondences_are_the_tracks_seen_in_all_three_images():
+    rng = np.random.default_rng(3)
+    t = _random_tracks(rng)
+    triplets = np.array([[0, 1, 2], [5, 3, 1], [2, 4, 5], [0, 4, 9]])  # image 9 has no observation (a virtual camera)
+    owner, obs = triplet_correspondences(t, triplets, max_per_triplet=0)
+    seen = np.zeros((t.n_tracks, 10), bool)
+    seen[t.track, t.image] = True
+    for k, tri in enumerate(np.sort(triplets, axis=1)):
+        mine = obs[owner == k]
+        expected = np.flatnonzero(seen[:, tri].all(axis=1))
+        assert sorted(t.track[mine[:, 0]]) == expected.tolist()
+        assert np.all(t.image[mine] == tri) and np.all(t.track[mine] == t.track[mine[:, :1]])
+    assert not np.any(owner == 3)
+
+
+def test_triplet_correspondences_keep_a_seeded_random_subset_of_each_triplet():
+    rng = np.random.default_rng(4)
+    t = _random_tracks(rng)
+    triplets = np.array([[0, 1, 2], [3, 4, 5], [1, 2, 3]])
+    all_owner, all_obs = triplet_correspondences(t, triplets, max_per_triplet=0)
+    owner, obs = triplet_correspondences(t, triplets, max_per_triplet=20, seed=7)
+    again = triplet_correspondences(t, triplets, max_per_triplet=20, seed=7)
+    other = triplet_correspondences(t, triplets, max_per_triplet=20, seed=8)
+    assert np.array_equal(owner, again[0]) and np.array_equal(obs, again[1])
+    assert not np.array_equal(obs, other[1])
+    for k in range(len(triplets)):
+        total = int(np.sum(all_owner == k))
+        mine = obs[owner == k]
+        assert len(mine) == min(20, total) and total > 20
+        assert {tuple(r) for r in mine} <= {tuple(r) for r in all_obs[all_owner == k]}
+        assert len({tuple(r) for r in mine}) == len(mine)
+    # the picks are spread over the triplet's matches, not the first 20 of them
+    assert np.max(t.track[obs[owner == 0][:, 0]]) > np.sort(t.track[all_obs[all_owner == 0][:, 0]])[19]
