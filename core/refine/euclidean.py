@@ -31,11 +31,16 @@ LOSSES = ("cauchy", "huber", "soft_l1", "trivial")
 SCHUR_MEMORY_BYTES = 2 * 1024 ** 3
 MAX_DIRECT_SOLVER_IMAGES = int(np.sqrt(SCHUR_MEMORY_BYTES / 8.0) // 6)  # 2730
 
-# Ceres stops when an iteration lowers the cost by less than this fraction: its own default, 1e-6 (GLOMAP's
-# global BA uses 1e-5). A relative change of 1e-6 in the squared error moves the RMS error by 5e-7 of
-# itself, far below what any pixel figure shows. It was 1e-8: on the Golden Statue and Sphinx track files
-# the iterations past 1e-6 took 3.3 and 1.7 times the time and left the mean error within 4e-5 px.
+# Ceres stops when an iteration lowers the cost by less than this fraction. With the intrinsics held, at
+# its own default, 1e-6 (GLOMAP's global BA uses 1e-5): poses and points have converged there (KITTI 06,
+# calibrated: the same positions to 5 decimals as at 1e-8, in half the time). A focal length being
+# refined can lie in a flat valley (short forward motion), where the cost falls by little per iteration
+# long before f has converged: on KITTI 06's ten 5-frame sub-sequences, self-calibrated, 1e-6 left f up
+# to 8 % away from where 1e-8 and 1e-10 agree (590 against 638 px). Solving again at 1e-6 until f
+# stopped moving did not help (each solve moved it by less than 1e-4), nor did a first round at 1e-6
+# and a second at 1e-8 (590 px again). So refining intrinsics keeps 1e-8 in every round.
 FUNCTION_TOLERANCE = 1e-6
+FUNCTION_TOLERANCE_INTRINSICS = 1e-8
 
 
 def _run_cancellable(solve, token, cancel) -> None:
@@ -115,7 +120,8 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
     options.ceres.loss_function_scale = float(loss_scale_px)
     options.ceres.solver_options.max_num_iterations = int(max_iterations)
     options.ceres.solver_options.num_threads = int(num_threads)
-    options.ceres.solver_options.function_tolerance = FUNCTION_TOLERANCE
+    intrinsics = refine_focal or refine_principal_point or radial
+    options.ceres.solver_options.function_tolerance = FUNCTION_TOLERANCE_INTRINSICS if intrinsics else FUNCTION_TOLERANCE
     options.ceres.max_num_images_direct_sparse_cpu_solver = MAX_DIRECT_SOLVER_IMAGES
 
     before = model.mean_reprojection_error()

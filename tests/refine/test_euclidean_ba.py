@@ -60,6 +60,24 @@ def test_shared_focal_is_refined_for_self_calibration():
     assert out.K[0, 0, 0] == pytest.approx(m.K[0, 0, 0], rel=0.01)
 
 
+def test_a_focal_length_in_a_flat_valley_is_converged(monkeypatch):
+    """Five frames of forward motion with 1 px noise fix f only weakly: the cost falls by little per
+    iteration long before f has converged. Refining it must end where a far tighter stop ends, not
+    where Ceres's default function tolerance (1e-6) leaves it (823 against 884 px here)."""
+    import core.refine.euclidean as euclidean
+
+    m, _ = _model(n=5, n_points=1500, seed=2)
+    noisy = replace(m.tracks, xy=m.tracks.xy + np.random.default_rng(2).normal(scale=1.0, size=m.tracks.xy.shape))
+    start = _perturb(replace(m, tracks=noisy), seed=12, focal=1.05, point_noise=0.05)
+    f = bundle_adjust(start, refine_focal=True).K[0, 0, 0]
+    monkeypatch.setattr(euclidean, "FUNCTION_TOLERANCE_INTRINSICS", 1e-12)
+    converged = bundle_adjust(start, refine_focal=True).K[0, 0, 0]
+    monkeypatch.setattr(euclidean, "FUNCTION_TOLERANCE_INTRINSICS", euclidean.FUNCTION_TOLERANCE)
+    early = bundle_adjust(start, refine_focal=True).K[0, 0, 0]
+    assert f == pytest.approx(converged, rel=1e-3)
+    assert abs(early / converged - 1) > 0.02  # the case is a real one: the default stop would be far off
+
+
 def test_robust_loss_ignores_outlier_observations():
     m, bad = _model(seed=4, outliers=0.05)
     out = bundle_adjust(_perturb(m, seed=5), loss="cauchy", loss_scale_px=1.0)
