@@ -14,7 +14,11 @@ where v_ij is the world bearing of observation (i, j). With w_ij = 1 / d_ij^2
 (d the current depth) the residual is the angle between bearing and ray, and a
 Cauchy factor on that angle discounts wrong matches; the weights are updated
 from each solution (IRLS). The points are eliminated per point (3x3 blocks),
-leaving a sparse 3n x 3n camera system. The gauge: the first camera stays at
+leaving a sparse 3n x 3n camera system. IRLS only starts the solve: its
+fixed point, with the weights held at the last depths, is not the angle
+cost's minimum, and on forward motion the difference is a drift of scale
+along the road (`_true_angle_minimum`), so Levenberg-Marquardt on the angle
+residuals themselves ends it. The gauge: the first camera stays at
 the origin of the solve, and the distance from it to the farthest camera along
 their initial direction keeps its initial value (without it the minimum is
 all cameras at one point). Calibrated models only; the
@@ -98,6 +102,85 @@ def _bearing_start(i, j, v, C, X, unseen, iterations: int = 30):
     return C, X
 
 
+def _angle_residuals(i, j, v, C, X):
+    """Each observation's offset e = X_j - C_i, its length d, and the angle residual r = (I - v v^T) e / d."""
+    e = X[j] - C[i]
+    d = np.linalg.norm(e, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = (e - v * np.einsum("ki,ki->k", v, e)[:, None]) / d[:, None]
+    return e, d, r
+
+
+def _sum_blocks(index: np.ndarray, blocks: np.ndarray, size: int) -> np.ndarray:
+    """Per-index sums of (k, ...) blocks: one bincount per entry, not a loop over observations."""
+    flat = blocks.reshape(len(blocks), -1)
+    out = np.stack([np.bincount(index, weights=flat[:, q], minlength=size) for q in range(flat.shape[1])], axis=1)
+    return out.reshape((size,) + blocks.shape[1:])
+
+
+def _true_angle_minimum(i, j, v, C, X, unseen, free, a, iterations: int = 20, tol: float = 1e-7):
+    """Levenberg-Marquardt on the angle residuals themselves, from the reweighted solve's end (see refine_positions).
+
+    The reweighted solve holds each weight 1/d^2 at the previous depths, so
+    its fixed point is not the minimum of the angle cost: the derivative of
+    the weights is missing, and what it leaves is a bias of the order of the
+    noise squared, summed over all observations, along the least constrained
+    direction. On forward motion that direction is a drift of scale along
+    the road: on a 300-frame straight KITTI window (0.5 px noise, the true
+    rotations, noise-free otherwise), the reweighted solve shrank the spacing
+    from 1.006 to 0.994 of the truth along the window, 0.24 m mean error with
+    every view of each track and 0.06 m with ten, where this minimum is
+    0.008 m and 0.009 m (exact observations: both to 1e-9). Here r has its
+    true Jacobian, (I - v v^T - r u^T) / d with u the unit offset, the same
+    Cauchy factor as the reweighted solve, and the same gauge: camera 0
+    fixed, and no step along `a` (free coordinates), the direction to the
+    farthest camera. The points are eliminated per point, as there.
+    """
+    n, N = len(C), len(X)
+    e, d, r = _angle_residuals(i, j, v, C, X)
+    if not np.all(np.isfinite(r)):  # a point on its camera: nothing to differentiate; keep the solve's end
+        return C, X
+    sigma = max(3.0 * 1.4826 * float(np.median(np.linalg.norm(r, axis=1))), 1e-12)
+    cost = lambda r: float(np.sum(np.log1p(np.einsum("ki,ki->k", r, r) / sigma ** 2)))  # noqa: E731 - Cauchy
+    f, damping = cost(r), 1e-6
+    for _ in range(iterations):
+        w = 1.0 / (1.0 + np.einsum("ki,ki->k", r, r) / sigma ** 2)
+        u = e / d[:, None]
+        J = (np.eye(3)[None] - v[:, :, None] * v[:, None, :] - r[:, :, None] * u[:, None, :]) / d[:, None, None]
+        Q = w[:, None, None] * np.einsum("kai,kaj->kij", J, J)  # d r / d X; d r / d C is its negative
+        g = w[:, None] * np.einsum("kai,ka->ki", J, r)
+        Hxx, gx = _sum_blocks(j, Q, N), _sum_blocks(j, g, N)
+        gc = -_sum_blocks(i, g, n)
+        Hcx = _block_sparse(i, j, -Q, (3 * n, 3 * N))
+        Hcc = _block_sparse(i, i, Q, (3 * n, 3 * n))
+        level = float(np.mean(np.trace(Hxx, axis1=1, axis2=2))) + 1e-300
+        while True:
+            Hxx_inv = np.linalg.inv(Hxx + (damping + 1e-12) * level * np.eye(3))
+            Hinv = _block_sparse(np.arange(N), np.arange(N), Hxx_inv, (3 * N, 3 * N))
+            S = Hcc - Hcx @ Hinv @ Hcx.T
+            S = S + damping * float(S.diagonal().mean()) * sp.identity(3 * n)
+            b = Hcx @ (Hinv @ gx.ravel()) - gc.ravel()
+            lu = spla.splu(sp.csc_matrix(S[free][:, free]))
+            y_a, y_b = lu.solve(a), lu.solve(b[free])
+            step = np.zeros(3 * n)
+            step[free] = y_b - (a @ y_b) / (a @ y_a) * y_a
+            dc = step.reshape(n, 3)
+            dx = -np.einsum("kij,kj->ki", Hxx_inv, gx + (Hcx.T @ step).reshape(N, 3))
+            dx[unseen] = 0.0
+            e2, d2, r2 = _angle_residuals(i, j, v, C + dc, X + dx)
+            f2 = cost(r2) if np.all(np.isfinite(r2)) else np.inf
+            if f2 <= f:
+                break
+            damping *= 10.0
+            if damping > 1e6:  # no step lowers the cost: at the minimum to working precision
+                return C, X
+        C, X, e, d, r, f = C + dc, X + dx, e2, d2, r2, f2
+        damping = max(damping / 10.0, 1e-12)
+        if np.linalg.norm(dc) <= tol * max(np.linalg.norm(C), 1e-12):
+            break
+    return C, X
+
+
 def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks, X: np.ndarray,
                      iterations: int = 10, tol: float = 1e-8, bearing_start: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Centres (n, 3) and points (n_tracks, 3) of cameras with fixed rotations, from the tracks.
@@ -167,4 +250,5 @@ def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks
         C, X = c, X_new
         if change < tol:
             break
+    C, X = _true_angle_minimum(i, j, v, C, X, unseen, free, a)
     return C + origin, X + origin

@@ -89,3 +89,18 @@ def test_r4_on_a_long_straight_trajectory_gets_its_centres_from_the_tracks():
         assert (m.info["cameras_from"] == "stitched") == (refine == "none")
     assert errors["none"] > 1.0  # measured: 3.0 m
     assert errors["tracks"] < 0.02  # measured: 0.005 m
+
+
+def test_the_angle_minimum_has_no_drift_of_scale_on_forward_motion():
+    """Reweighting by 1/d^2 held at the last depths has a fixed point that is not the angle cost's minimum, and
+    the difference (of the order of the noise squared, summed along the road) shrinks the spacing along
+    forward motion. From the true centres and rotations, with 0.5 px noise, the reweighted solve alone ends
+    3.1e-5 of the span off here; the minimum of the angle cost itself, 1.0e-5."""
+    s = make_scene(SceneOptions(layout="kitti", n_cameras=100, n_points=6000, seed=1))
+    rng = np.random.default_rng(1)
+    point, cam = np.nonzero(s.visible.T)
+    xy = s.project()[cam, point] + rng.normal(0, 0.5, (len(point), 2))
+    t = Tracks(point, cam, np.arange(len(point)), xy, len(s.points))
+    C, _ = refine_positions(s.R, s.C, s.K, t, s.points)
+    span = np.linalg.norm(s.C[-1] - s.C[0])
+    assert pose_errors(s.R, C, np.ones(100, bool), s.R, s.C).mean_position < 2e-5 * span
