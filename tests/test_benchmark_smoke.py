@@ -132,3 +132,37 @@ def test_a_ratio_to_a_peer_leaves_out_what_either_side_failed():
     assert ratio_where_both_succeeded(linea, peer, "position_error") == (0.5, 1)
     assert ratio_where_both_succeeded(linea, peer, "seconds", "position_error") == (2.0, 1)
     assert np.isnan(ratio_where_both_succeeded(linea[2:], peer[2:], "position_error")[0])
+
+
+def test_a_scale_scene_that_fails_is_a_row_with_where_it_failed(monkeypatch):
+    """An uncalibrated scene whose self-calibration fails must not end the sweep: its row says where and why."""
+    from types import SimpleNamespace
+
+    import core.pipeline
+    from core.benchmark import scale
+    from core.errors import ReconstructionError
+
+    def fails_in_bundle_adjustment(*args, on_stage=None, **kwargs):
+        for stage in ("cover", "averaging", "recovery", "bundle_adjustment"):
+            on_stage(SimpleNamespace(kind="started", stage=stage))
+        raise ReconstructionError("nothing was reconstructed")
+
+    monkeypatch.setattr(core.pipeline, "run", fails_in_bundle_adjustment)
+    row = scale.run_tracks(12, seed=0, method="r4", threads=1, calibrated=False)
+    assert row["input"] == "tracks, uncalibrated" and row["registered_fraction"] == 0.0
+    assert row["failed_in"] == "bundle_adjustment" and "nothing was reconstructed" in row["error"]
+    assert row["peak_mb"] > 50 and np.isfinite(row["total_s"])
+
+
+def test_ba_from_the_true_cameras_stays_near_them():
+    """The reference row of `linea benchmark auto --ba-from-truth`: BA started at the truth, on the input's
+    tracks (0.5 px noise, 10 % outlier matches), ends within a small fraction of the 1.3 m spacing."""
+    from core.benchmark.auto import _window_input
+    from core.benchmark.common import ba_from_truth
+    from core.pipeline import PipelineOptions
+
+    scene, inputs = _window_input("00:0:20", seed=0, calibrated=True, threads=1)
+    row = ba_from_truth(inputs, PipelineOptions(seed=0), (scene.R, scene.C))
+    assert row["registered_fraction"] == 1.0
+    assert row["position_error"] < 0.01 and row["rotation_error_deg"] < 0.05
+    assert 0.4 < row["reprojection_px"] < 0.9  # the noise's level: neither exact nor off

@@ -22,6 +22,7 @@ from .common import linea_on_graph, markdown_table, median, peer_row, write_json
 # 30-frame turns whose consecutive triplets turn by under 5 degrees each, and a 300-frame curving road
 WINDOWS = ("00:0:20", "06:750:300", "06:250:500", "00:1535:30", "07:125:30", "07:300:300")
 METHODS = ("auto", "vc", "r4")
+TRUTH_START = "BA from the true cameras"
 
 
 def _window_input(window: str, seed: int, calibrated: bool, threads: int):
@@ -38,13 +39,15 @@ def _window_input(window: str, seed: int, calibrated: bool, threads: int):
     return scene, Inputs("synthetic", Path("."), graph, build_tracks(graph), "ground-truth K" if calibrated else "none")
 
 
-def run(windows, seeds, calibrated: bool, ba: bool, threads: int, glomap: bool = False) -> list[dict]:
+def run(windows, seeds, calibrated: bool, ba: bool, threads: int, glomap: bool = False,
+        from_truth: bool = False) -> list[dict]:
     from ..io.colmap_db import write_database
     from ..solver import choose_method
+    from .common import ba_from_truth
     from .peers import run_peer
 
     rows = []
-    methods = METHODS + (("glomap",) if glomap else ())
+    methods = METHODS + (("glomap",) if glomap else ()) + ((TRUTH_START,) if from_truth else ())
     for window in windows:
         for seed in seeds:
             scene, inputs = _window_input(window, seed, calibrated, threads)
@@ -58,6 +61,8 @@ def run(windows, seeds, calibrated: bool, ba: bool, threads: int, glomap: bool =
                     write_database(inputs.graph, db)
                     runs["glomap"] = peer_row(run_peer("glomap", db, None, inputs.graph.names, seed=seed),
                                               (scene.R, scene.C))
+            if from_truth:
+                runs[TRUTH_START] = ba_from_truth(inputs, PipelineOptions(seed=seed), (scene.R, scene.C))
             for method in methods:
                 row = dict(runs[method], window=window, seed=seed, method=method, auto_pick=pick,
                            baseline_spread_deg=why["baseline_spread_deg"], collinear_fraction=why["collinear_fraction"])
@@ -114,6 +119,9 @@ def add_parser(sub):
     p.add_argument("--uncalibrated", action="store_true", help="fundamental matrices, no K")
     p.add_argument("--ba", action="store_true", help="also bundle-adjust (and upgrade uncalibrated models)")
     p.add_argument("--glomap", action="store_true", help="also run GLOMAP on the same matches (calibrated)")
+    p.add_argument("--ba-from-truth", action="store_true",
+                   help="also a row of Linea's BA started from the true cameras (calibrated, with --ba): how far the "
+                        "observations themselves pin the cameras down")
     p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="worker processes for the scenes' RANSAC")
     p.add_argument("--out", default="benchmark-auto", help="folder for results.json")
     p.set_defaults(func=main)
@@ -121,7 +129,8 @@ def add_parser(sub):
 
 def main(a) -> int:
     calibrated = not a.uncalibrated
-    rows = run(a.windows, a.seeds, calibrated, a.ba, a.threads, a.glomap and calibrated)
+    rows = run(a.windows, a.seeds, calibrated, a.ba, a.threads, a.glomap and calibrated,
+               a.ba_from_truth and a.ba and calibrated)
     table = summary(rows, calibrated)
     unit = "pos. err. (m)" if calibrated else "reproj. (px)"
     columns = [("window", "window", 0), ("method", "method", 0), ("spread", "baseline spread (deg)", 1),

@@ -93,6 +93,39 @@ def linea_on_graph(inputs, options, truth=None, refine: bool = True, cache=None)
     return row
 
 
+def ba_from_truth(inputs, options, truth) -> dict:
+    """Where Linea's BA ends from the true cameras, on all the input's tracks: a reference for a row after BA.
+
+    Along a straight road the cost has a flat valley (a slow drift of scale), and where BA ends in it
+    depends on where it starts: on a 300-frame straight KITTI window, BA from the true cameras ended
+    0.034 m off at a lower cost than BA from Linea's start, which ended 0.007 m off. This row says how far
+    the observations themselves pin the cameras down, so that a difference between methods after BA can
+    be read against it. The points are triangulated with the true cameras and held to 4 px, as BA's rounds
+    hold them; then the same two rounds as `linea reconstruct` run.
+    """
+    from ..geometry import projection_from_pose
+    from ..model import Model
+    from ..pipeline import refine
+    from ..recovery.triangulate import to_euclidean, triangulate
+    from ..refine.filtering import clean
+
+    R, C = truth
+    g, t = inputs.graph, inputs.tracks
+    t0 = time.perf_counter()
+    registered = np.bincount(t.image, minlength=g.n_images) > 0
+    P = projection_from_pose(g.K, R, C)
+    X = to_euclidean(triangulate(P, t, registered)[0])
+    finite = np.all(np.isfinite(X), axis=1)
+    t, X = t.select(finite), X[finite]
+    start = clean(Model(list(g.names), g.sizes.copy(), registered, P, X, t, K=g.K.copy(), R=R.copy(), C=C.copy(),
+                        metric=True), max_error_px=4.0)
+    m = refine([start], options)[0][0]
+    e = pose_errors(m.R, m.C, m.registered, R, C)
+    return {"seconds": time.perf_counter() - t0, "registered_fraction": m.n_registered / g.n_images,
+            "reprojection_px": m.mean_reprojection_error(), "position_error": e.mean_position,
+            "rotation_error_deg": e.mean_rotation}
+
+
 def ratio_where_both_succeeded(rows: list[dict], peer_rows: list[dict], metric: str,
                                success: str | None = None) -> tuple[float, int]:
     """Mean of `metric` over the runs (sub-sequences) where both sides have `success` (default: `metric`),

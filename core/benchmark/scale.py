@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import ReconstructionError
 from ..evaluate import pose_errors
 from ..pipeline import STAGES, Inputs, Intrinsics, PipelineOptions
 from .averaging import straightest_window
@@ -147,23 +148,35 @@ def run_images(n: int, seed: int, threads: int, workdir: Path) -> dict:
                 {"render_s": render_s, "method": result.method})
 
 
-def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1) -> dict:
+def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1, calibrated: bool = True) -> dict:
+    """One track-level scene through the pipeline; uncalibrated, from fundamental matrices to the metric upgrade."""
     from .. import pipeline
     from ..tracks import build_tracks
     from ..synthetic import MeasureOptions, measure
 
     scene = _trajectory_scene(n, 60, seed)
-    graph = measure(scene, MeasureOptions(noise_px=0.5, outlier_fraction=0.1, calibrated=True, seed=seed,
+    graph = measure(scene, MeasureOptions(noise_px=0.5, outlier_fraction=0.1, calibrated=calibrated, seed=seed,
                                           max_pairs_per_image=8, threads=threads))
     graph = pipeline.screen_baselines(graph)  # as load_input does: the trajectory may stand still
-    inputs = Inputs("synthetic", Path("."), graph, build_tracks(graph), "ground-truth K")
+    inputs = Inputs("synthetic", Path("."), graph, build_tracks(graph), "ground-truth K" if calibrated else "none")
     options = PipelineOptions(seed=seed, method=method)
+    label = "tracks" if calibrated else "tracks, uncalibrated"
+    t0 = time.perf_counter()
     with StageMonitor() as mon:
-        r = pipeline.run(inputs.path, options, inputs=inputs, on_stage=mon.on_stage)
+        try:
+            r = pipeline.run(inputs.path, options, inputs=inputs, on_stage=mon.on_stage)
+        except ReconstructionError as e:  # a failed row, with how far it got, not the end of the benchmark
+            return {"input": label, "n": n, "registered_fraction": 0.0, "total_s": time.perf_counter() - t0,
+                    "peak_mb": max(mon.peak.values(), default=np.nan), "failed_in": mon.stage, "error": str(e),
+                    **{f"{s}_mb": mon.peak.get(s, np.nan) for s in STAGES}}
     timings = {s: r.timings[s] for s in ("cover", "averaging", "recovery", "bundle_adjustment")}
+    m = r.models[0]
     extra = {"method": r.method, "pairs": len(graph.pairs), "no_baseline_pairs": len(graph.info["no_baseline_pairs"]),
-             "triplets": int(r.cover.kept.sum())}
-    return _row("tracks", n, timings, mon.peak, r.models[0], scene, extra)
+             "triplets": int(r.cover.kept.sum()), "calibrated": calibrated,
+             "reprojection_px": r.reprojection([m])["mean_px"]}  # over all observations, as EVALUATION.md counts
+    if not calibrated:
+        extra["focal_error"] = float(np.median(m.K[m.registered, 0, 0]) / scene.K[0, 0, 0] - 1.0)
+    return _row(label, n, timings, mon.peak, m, scene, extra)
 
 
 def growth(rows: list[dict]) -> dict[str, float]:
@@ -181,7 +194,7 @@ def growth(rows: list[dict]) -> dict[str, float]:
 COLUMNS = [("input", "input", 0), ("n", "cameras", 0), ("method", "method", 0)] + [
     (f"{s}_s", f"{s.replace('bundle_adjustment', 'BA')} s", 2) for s in STAGES] + [
     ("total_s", "total s", 1), ("peak_mb", "peak MiB", 0), ("registered_fraction", "registered", 2),
-    ("position_error", "pos. err. (m)", 3)]
+    ("reprojection_px", "reproj. (px)", 3), ("position_error", "pos. err. (m)", 3)]
 MEMORY = [("input", "input", 0), ("n", "cameras", 0)] + [
     (f"{s}_mb", f"{s.replace('bundle_adjustment', 'BA')} MiB", 0) for s in STAGES]
 
@@ -195,6 +208,8 @@ def add_parser(sub):
                    help="worker processes for the front end and the scenes' two-view RANSAC")
     p.add_argument("--method", default="auto", choices=["auto", "vc", "r4", "gesfm"],
                    help="method for the track-level scenes (one method keeps the growth exponents comparable)")
+    p.add_argument("--uncalibrated", action="store_true",
+                   help="track-level scenes from fundamental matrices, self-calibrated (the image folder keeps its K)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="benchmark-scale", help="folder for results.json and the plot")
     p.set_defaults(func=main)
@@ -210,7 +225,7 @@ def main(a) -> int:
         print(markdown_table(rows[-1:], COLUMNS), flush=True)
     track_rows = []
     for n in a.cameras:
-        track_rows.append(run_tracks(n, a.seed, a.method, a.threads))
+        track_rows.append(run_tracks(n, a.seed, a.method, a.threads, calibrated=not a.uncalibrated))
         print(markdown_table(track_rows[-1:], COLUMNS), flush=True)
     rows += track_rows
     print("\n### time per stage\n\n" + markdown_table(rows, COLUMNS))
@@ -218,14 +233,14 @@ def main(a) -> int:
     slopes = growth(track_rows) if len(track_rows) >= 2 else {}
     if slopes:
         print("\n### growth exponent (time ~ n^k, track-level scenes)\n")
-        picked = sorted({r["method"] for r in track_rows})
+        picked = sorted({r["method"] for r in track_rows if "method" in r})
         if len(picked) > 1:
             print(f"(auto picked {', '.join(picked)} at different sizes, so these mix methods: give --method)\n")
         print("| stage | k |\n|---|---|\n" + "\n".join(f"| {s} | {k:.2f} |" for s, k in slopes.items()))
         steep = [s for s in STAGES if slopes.get(s, 0.0) > SUPERLINEAR]
         print(f"\nfirst stage steeper than n^{SUPERLINEAR}: {steep[0] if steep else 'none'}")
         sizes = [r["n"] for r in track_rows]
-        plot(out / "scale_time.png", {s: (sizes, [r[f"{s}_s"] for r in track_rows]) for s in slopes},
+        plot(out / "scale_time.png", {s: (sizes, [r.get(f"{s}_s", np.nan) for r in track_rows]) for s in slopes},
              "cameras", "time (s)", "Time per stage against n (log-log)", loglog=True)
     write_json(out / "results.json", {"rows": rows, "growth_exponents": slopes})
     print(f"\nresults: {out / 'results.json'}")
