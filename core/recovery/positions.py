@@ -118,6 +118,23 @@ def _sum_blocks(index: np.ndarray, blocks: np.ndarray, size: int) -> np.ndarray:
     return out.reshape((size,) + blocks.shape[1:])
 
 
+def _reduced_system(i, j, Q, Hxx_inv, n: int, N: int):
+    """Hcx and the cameras' 3n x 3n system S = Hcc - Hcx Hxx^-1 Hxc, the points eliminated per point."""
+    Hcx = _block_sparse(i, j, -Q, (3 * n, 3 * N))
+    Hinv = _block_sparse(np.arange(N), np.arange(N), Hxx_inv, (3 * N, 3 * N))
+    S = _block_sparse(i, i, Q, (3 * n, 3 * n)) - Hcx @ Hinv @ Hcx.T
+    return Hcx, Hinv, S
+
+
+def _solve_in_gauge(S, b: np.ndarray, free: np.ndarray, a: np.ndarray, D: float) -> np.ndarray:
+    """argmin c^T S c - 2 b^T c subject to a^T c = D, over the free coordinates (the others 0), as (n, 3)."""
+    lu = spla.splu(sp.csc_matrix(S[free][:, free]))
+    y_a, y_b = lu.solve(a), lu.solve(b[free])
+    c = np.zeros(len(free))
+    c[free] = y_b + (D - a @ y_b) / (a @ y_a) * y_a
+    return c.reshape(-1, 3)
+
+
 def _true_angle_minimum(i, j, v, C, X, unseen, free, a, iterations: int = 20, tol: float = 1e-7):
     """Levenberg-Marquardt on the angle residuals themselves, from the reweighted solve's end (see refine_positions).
 
@@ -151,21 +168,13 @@ def _true_angle_minimum(i, j, v, C, X, unseen, free, a, iterations: int = 20, to
         g = w[:, None] * np.einsum("kai,ka->ki", J, r)
         Hxx, gx = _sum_blocks(j, Q, N), _sum_blocks(j, g, N)
         gc = -_sum_blocks(i, g, n)
-        Hcx = _block_sparse(i, j, -Q, (3 * n, 3 * N))
-        Hcc = _block_sparse(i, i, Q, (3 * n, 3 * n))
         level = float(np.mean(np.trace(Hxx, axis1=1, axis2=2))) + 1e-300
         while True:
             Hxx_inv = np.linalg.inv(Hxx + (damping + 1e-12) * level * np.eye(3))
-            Hinv = _block_sparse(np.arange(N), np.arange(N), Hxx_inv, (3 * N, 3 * N))
-            S = Hcc - Hcx @ Hinv @ Hcx.T
+            Hcx, Hinv, S = _reduced_system(i, j, Q, Hxx_inv, n, N)
             S = S + damping * float(S.diagonal().mean()) * sp.identity(3 * n)
-            b = Hcx @ (Hinv @ gx.ravel()) - gc.ravel()
-            lu = spla.splu(sp.csc_matrix(S[free][:, free]))
-            y_a, y_b = lu.solve(a), lu.solve(b[free])
-            step = np.zeros(3 * n)
-            step[free] = y_b - (a @ y_b) / (a @ y_a) * y_a
-            dc = step.reshape(n, 3)
-            dx = -np.einsum("kij,kj->ki", Hxx_inv, gx + (Hcx.T @ step).reshape(N, 3))
+            dc = _solve_in_gauge(S, Hcx @ (Hinv @ gx.ravel()) - gc.ravel(), free, a, 0.0)
+            dx = -np.einsum("kij,kj->ki", Hxx_inv, gx + (Hcx.T @ dc.ravel()).reshape(N, 3))
             dx[unseen] = 0.0
             e2, d2, r2 = _angle_residuals(i, j, v, C + dc, X + dx)
             f2 = cost(r2) if np.all(np.isfinite(r2)) else np.inf
@@ -226,24 +235,15 @@ def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks
         Q = w[:, None, None] * proj
         # normal equations [[Hcc, Hcx], [Hxc, Hxx]]; a faint pull mu towards the current points keeps
         # the depth of nearly parallel rays (points near the epipole of forward motion) finite
-        Hxx = np.zeros((N, 3, 3))
-        np.add.at(Hxx, j, Q)
+        Hxx = _sum_blocks(j, Q, N)
         mu = 1e-9 * float(np.mean(np.trace(Hxx, axis1=1, axis2=2)))
         Hxx += mu * np.eye(3)
         Hxx_inv = np.linalg.inv(Hxx)
         pull = mu * X
-        Hcx = _block_sparse(i, j, -Q, (3 * n, 3 * N))
-        Hinv = _block_sparse(np.arange(N), np.arange(N), Hxx_inv, (3 * N, 3 * N))
-        S = _block_sparse(i, i, Q, (3 * n, 3 * n)) - Hcx @ Hinv @ Hcx.T
+        Hcx, Hinv, S = _reduced_system(i, j, Q, Hxx_inv, n, N)
         eps = 1e-9 * float(S.diagonal().mean())  # the same faint pull for cameras left without observations
         S = S + eps * sp.identity(3 * n)
-        b = eps * C.ravel() - Hcx @ (Hinv @ pull.ravel())
-        lu = spla.splu(sp.csc_matrix(S[free][:, free]))
-        # minimise c^T S c - 2 b^T c subject to a^T c = D
-        y_a, y_b = lu.solve(a), lu.solve(b[free])
-        c = np.zeros(3 * n)
-        c[free] = y_b + (D - a @ y_b) / (a @ y_a) * y_a
-        c = c.reshape(n, 3)
+        c = _solve_in_gauge(S, eps * C.ravel() - Hcx @ (Hinv @ pull.ravel()), free, a, D)
         X_new = np.einsum("kij,kj->ki", Hxx_inv, pull - (Hcx.T @ c.ravel()).reshape(N, 3))
         X_new[unseen] = X[unseen]
         change = np.linalg.norm(c - C) / max(np.linalg.norm(C), 1e-12)
