@@ -97,6 +97,14 @@ def test_auto_against_vc_and_r4(tmp_path):
     assert "| 00:0:12 | auto (vc) |" in out
 
 
+def test_auto_with_chosen_methods_and_ba_from_the_true_cameras(tmp_path):
+    bench("auto", "--windows", "00:0:12", "--seeds", 0, "--methods", "vc", "--ba", "--ba-from-truth", "--threads", 1,
+          "--out", tmp_path)
+    rows = json.loads((tmp_path / "results.json").read_text())["rows"]
+    assert [row["method"] for row in rows] == ["vc", "BA from the true cameras"]
+    assert all(row["registered_fraction"] == 1.0 and row["position_error"] < 0.05 for row in rows)
+
+
 def test_auto_refuses_a_window_past_the_sequence():
     p = subprocess.run([sys.executable, "-m", "core.cli", "benchmark", "auto", "--windows", "06:1090:300"],
                        capture_output=True, text=True, timeout=60)

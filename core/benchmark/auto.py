@@ -40,21 +40,23 @@ def _window_input(window: str, seed: int, calibrated: bool, threads: int):
 
 
 def run(windows, seeds, calibrated: bool, ba: bool, threads: int, glomap: bool = False,
-        from_truth: bool = False) -> list[dict]:
+        from_truth: bool = False, linea_methods=METHODS) -> list[dict]:
     from ..io.colmap_db import write_database
     from ..solver import choose_method
     from .common import ba_from_truth
     from .peers import run_peer
 
     rows = []
-    methods = METHODS + (("glomap",) if glomap else ()) + ((TRUTH_START,) if from_truth else ())
+    methods = tuple(linea_methods) + (("glomap",) if glomap else ()) + ((TRUTH_START,) if from_truth else ())
     for window in windows:
         for seed in seeds:
             scene, inputs = _window_input(window, seed, calibrated, threads)
             pick, why = choose_method(inputs.graph, seed=seed)
+            wanted = {m for m in linea_methods if m != "auto"} | ({pick} if "auto" in linea_methods else set())
             runs = {m: linea_on_graph(inputs, PipelineOptions(seed=seed, method=m), (scene.R, scene.C), refine=ba)
-                    for m in METHODS[1:]}
-            runs["auto"] = dict(runs[pick])  # auto runs its pick with the same options: the same run
+                    for m in METHODS[1:] if m in wanted}
+            if "auto" in linea_methods:
+                runs["auto"] = dict(runs[pick])  # auto runs its pick with the same options: the same run
             if glomap:  # the very same matches and two-view geometries, through one COLMAP database
                 with tempfile.TemporaryDirectory() as tmp:
                     db = Path(tmp) / "matches.db"
@@ -119,6 +121,8 @@ def add_parser(sub):
     p.add_argument("--uncalibrated", action="store_true", help="fundamental matrices, no K")
     p.add_argument("--ba", action="store_true", help="also bundle-adjust (and upgrade uncalibrated models)")
     p.add_argument("--glomap", action="store_true", help="also run GLOMAP on the same matches (calibrated)")
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS),
+                   help="Linea's methods to run (auto runs its pick)")
     p.add_argument("--ba-from-truth", action="store_true",
                    help="also a row of Linea's BA started from the true cameras (calibrated, with --ba): how far the "
                         "observations themselves pin the cameras down")
@@ -130,7 +134,7 @@ def add_parser(sub):
 def main(a) -> int:
     calibrated = not a.uncalibrated
     rows = run(a.windows, a.seeds, calibrated, a.ba, a.threads, a.glomap and calibrated,
-               a.ba_from_truth and a.ba and calibrated)
+               a.ba_from_truth and a.ba and calibrated, a.methods)
     table = summary(rows, calibrated)
     unit = "pos. err. (m)" if calibrated else "reproj. (px)"
     columns = [("window", "window", 0), ("method", "method", 0), ("spread", "baseline spread (deg)", 1),
