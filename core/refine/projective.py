@@ -32,7 +32,9 @@ Why it is built this way:
   Its blocks come from one BLAS product per pair of cameras that share
   points, which measured 3x faster than a block-sparse (BSR) product and 13x
   faster than stacked per-observation-pair products on a Sphinx-sized
-  problem. Everything per observation or per point is batched numpy; the
+  problem. Listing the pairs of observations costs memory with the square
+  of the tracks' lengths, so past MAX_OBSERVATION_PAIRS the system comes from
+  one sparse product instead. Everything per observation or per point is batched numpy; the
   only Python loops run over cameras, camera pairs and iterations.
 - Measured alternatives (tests/refine/bench_projective.py, 20 cameras, 5000
   points): this solver 0.9 s to 1.05 px; scipy.optimize.least_squares (trf,
@@ -54,7 +56,7 @@ from typing import Callable
 
 import numpy as np
 import scipy.linalg
-from scipy.sparse import csr_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 
 from ..errors import Cancelled, InputError
 from ..tracks import Tracks
@@ -209,20 +211,31 @@ def _huber_weights(e: np.ndarray, huber: float) -> np.ndarray:
     return np.where(n <= huber, 1.0, huber / np.maximum(n, 1e-300))
 
 
+# Beyond this many pairs of observations of one point, the reduced camera system comes from one sparse
+# product instead of a product per camera pair over listed pairs: the list takes about 80 bytes a pair
+# (1.3 GiB here), and an uncalibrated 1000-camera KITTI trajectory had 227 million. Below it the listed
+# pairs are the faster way: Golden Statue's refine stage took 30.5 s with them and 34.0 s with the product.
+MAX_OBSERVATION_PAIRS = 2 ** 24
+
+
 class _Structure:
     """Index structure of a bundle problem whose observations are sorted by camera:
-    camera slices, sums per point, and the observation pairs that share a point,
-    grouped by camera pair."""
+    camera slices, sums per point, and (up to MAX_OBSERVATION_PAIRS) the observation
+    pairs that share a point, grouped by camera pair."""
 
     def __init__(self, cam: np.ndarray, pt: np.ndarray, n_cams: int, n_points: int):
         m = len(cam)
         self.cam, self.pt, self.n_cams, self.n_points = cam, pt, n_cams, n_points
         self.cam_start = np.searchsorted(cam, np.arange(n_cams + 1)).tolist()
         self.by_pt = csr_matrix((np.ones(m), (pt, np.arange(m))), shape=(n_points, m))
+        self._pattern = None
+        self.pairs = None  # (camera i, camera j, start, end) into pair_a / pair_b, when they are listed
         # observation pairs (a, b) of one point with cam[a] < cam[b]
         order = np.lexsort((cam, pt))
         p_sorted = pt[order]
         counts = np.bincount(p_sorted, minlength=n_points)
+        if int(np.sum(counts * (counts - 1) // 2)) > MAX_OBSERVATION_PAIRS:
+            return
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         L = counts[p_sorted]  # track length of each (sorted) observation
         rank = np.arange(m) - starts[p_sorted]
@@ -240,6 +253,16 @@ class _Structure:
         uk, st = np.unique(key, return_index=True)
         self.pairs = list(zip((uk // n_cams).tolist(), (uk % n_cams).tolist(), st.tolist(),
                               np.append(st[1:], len(key)).tolist()))
+
+    def camera_rows_pattern(self, pp: int, pc: int) -> tuple[np.ndarray, np.ndarray]:
+        """CSR indices and row pointers of Zs^T (rows: camera i's pc entries; columns: its points' pp
+        entries, in observation order), made once per problem."""
+        if self._pattern is None or self._pattern[0] != (pp, pc):
+            cols = [np.tile((self.pt[a:b, None] * pp + np.arange(pp)).ravel(), pc)
+                    for a, b in zip(self.cam_start[:-1], self.cam_start[1:])]
+            lengths = np.repeat(np.diff(self.cam_start) * pp, pc)
+            self._pattern = ((pp, pc), np.concatenate(cols), np.concatenate([[0], np.cumsum(lengths)]))
+        return self._pattern[1], self._pattern[2]
 
     def per_camera(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
         """sum_k A_k^T B_k over each camera's observations, A (m, r, p), B (m, r[, q])."""
@@ -428,13 +451,9 @@ def _solve_damped(st: _Structure, U, V, WoT, gc, gp, Dc, Dp, lam, glob=None):
     if n == 0 and glob is None:
         return np.zeros((0, pc)), -np.matmul(np.swapaxes(Li, 1, 2), Ligp[:, :, None])[:, :, 0], None
     Zt = np.matmul(Li[pt], WoT)  # Z_k^T, (m, pp, pc)
-    diag = U + lam * Dc[:, :, None] * np.eye(pc) - st.per_camera(Zt, Zt)
-    rhs = -gc + st.per_camera(Zt, Ligp[pt])
-    Z2 = Zt.reshape(len(Zt), pp * pc)
-    pa, pb = st.pair_a, st.pair_b
-    blocks = [Z2.take(pa[s:t], axis=0).reshape(-1, pc).T @ Z2.take(pb[s:t], axis=0).reshape(-1, pc)
-              for _i, _j, s, t in st.pairs]
-    b = rhs.ravel()
+    sparse = n * pc > DENSE_LIMIT
+    S = _reduced_camera_system(st, Zt, U + lam * Dc[:, :, None] * np.eye(pc), dense=not sparse)
+    b = (-gc + st.per_camera(Zt, Ligp[pt])).ravel()
     coupling = None
     if glob is not None:  # the global parameters' rows of the reduced system
         ng = len(glob["g"])
@@ -442,8 +461,8 @@ def _solve_damped(st: _Structure, U, V, WoT, gc, gp, Dc, Dp, lam, glob=None):
         z2 = Zg.reshape(-1, ng)
         coupling = ((glob["Ucg"] - st.per_camera(Zt, Zg[pt])).reshape(n * pc, ng),
                     glob["U"] + lam * np.diag(glob["D"]) - z2.T @ z2, -glob["g"] + z2.T @ Ligp.ravel())
-    solve = _solve_sparse if n * pc > DENSE_LIMIT else _solve_dense
-    x = solve(st, diag, blocks, b, coupling, n, pc)
+    solve = _solve_sparse if sparse else _solve_dense
+    x = solve(S, b, coupling)
     if x is None or not np.all(np.isfinite(x)):
         return None
     dc = x[:n * pc].reshape(n, pc)
@@ -459,14 +478,52 @@ def _solve_damped(st: _Structure, U, V, WoT, gc, gp, Dc, Dp, lam, glob=None):
 DENSE_LIMIT = 6000  # reduced systems larger than this are solved sparse (about 550 projective cameras)
 
 
-def _solve_dense(st, diag, blocks, b, coupling, n, pc):
-    """The reduced camera system (and the global parameters' rows) as one dense matrix, by Cholesky."""
-    S = np.zeros((n * pc, n * pc))
-    for i in range(n):
-        S[i * pc:(i + 1) * pc, i * pc:(i + 1) * pc] = diag[i]
+def _reduced_camera_system(st: _Structure, Zt: np.ndarray, diag: np.ndarray, dense: bool):
+    """S = blockdiag(diag) - sum over points of Z_k Z_l^T for the pairs (k, l) of its observations.
+
+    With the pairs listed (st.pairs), one BLAS product per pair of cameras
+    that share points gives each off-diagonal block. Without (too many
+    pairs), one sparse product Zs^T Zs, Zs holding each Z_k^T at (its point,
+    its camera): the same work, but memory only for the camera pairs that
+    share points.
+    """
+    m, pp, pc = Zt.shape
+    n = len(diag)
+    at = np.arange(n)[:, None] * pc + np.arange(pc)  # (n, pc) the rows of each camera
+    if st.pairs is None:
+        indices, indptr = st.camera_rows_pattern(pp, pc)
+        # row (camera i, entry c) holds camera i's observations in order, pp entries each
+        data = np.concatenate([Zt[a:b].transpose(2, 0, 1).ravel() for a, b in zip(st.cam_start[:-1], st.cam_start[1:])])
+        ZsT = csr_matrix((data, indices, indptr), shape=(n * pc, st.n_points * pp))
+        D = csr_matrix((diag.ravel(), (np.repeat(at, pc, axis=1).ravel(), np.tile(at, (1, pc)).ravel())),
+                       shape=(n * pc, n * pc))
+        S = D - ZsT @ ZsT.T.tocsr()
+        return S.toarray() if dense else S
+    diag = diag - st.per_camera(Zt, Zt)
+    Z2 = Zt.reshape(m, pp * pc)
+    pa, pb = st.pair_a, st.pair_b
+    blocks = [Z2.take(pa[s:t], axis=0).reshape(-1, pc).T @ Z2.take(pb[s:t], axis=0).reshape(-1, pc)
+              for _i, _j, s, t in st.pairs]
+    if dense:
+        S = np.zeros((n * pc, n * pc))
+        for i in range(n):
+            S[i * pc:(i + 1) * pc, i * pc:(i + 1) * pc] = diag[i]
+        for (i, j, _s, _t), B in zip(st.pairs, blocks):
+            S[i * pc:(i + 1) * pc, j * pc:(j + 1) * pc] = -B
+            S[j * pc:(j + 1) * pc, i * pc:(i + 1) * pc] = -B.T
+        return S
+    r0 = np.arange(pc)
+    rows, cols, vals = [np.repeat(at, pc, axis=1).ravel()], [np.tile(at, (1, pc)).ravel()], [diag.ravel()]
     for (i, j, _s, _t), B in zip(st.pairs, blocks):
-        S[i * pc:(i + 1) * pc, j * pc:(j + 1) * pc] = -B
-        S[j * pc:(j + 1) * pc, i * pc:(i + 1) * pc] = -B.T
+        rr, cc = np.repeat(i * pc + r0, pc), np.tile(j * pc + r0, pc)
+        rows += [rr, cc]
+        cols += [cc, rr]
+        vals += [-B.ravel(), -B.ravel()]
+    return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n * pc, n * pc))
+
+
+def _solve_dense(S, b, coupling):
+    """The reduced camera system (and the global parameters' rows) as one dense matrix, by Cholesky."""
     if coupling is not None:
         Scg, Sgg, bg = coupling
         S = np.block([[S, Scg], [Scg.T, Sgg]])
@@ -478,7 +535,7 @@ def _solve_dense(st, diag, blocks, b, coupling, n, pc):
         return None
 
 
-def _solve_sparse(st, diag, blocks, b, coupling, n, pc):
+def _solve_sparse(S, b, coupling):
     """The reduced camera system as a sparse matrix (only camera pairs that share
     points have a block), factorised by SuperLU. For large scenes, where the
     dense 11n x 11n system would not fit.
@@ -488,20 +545,9 @@ def _solve_sparse(st, diag, blocks, b, coupling, n, pc):
     Schur complement of the camera block, Sgg - Scg^T S^-1 Scg (one solve per
     global parameter with the same factorisation).
     """
-    from scipy.sparse import coo_matrix
     from scipy.sparse.linalg import splu
 
-    r0 = np.arange(pc)
-    at = (np.arange(n)[:, None] * pc + r0)  # (n, pc) the rows of each camera
-    rows = [np.repeat(at, pc, axis=1).ravel()]
-    cols = [np.tile(at, (1, pc)).ravel()]
-    vals = [diag.ravel()]
-    for (i, j, _s, _t), B in zip(st.pairs, blocks):
-        rr, cc = np.repeat(i * pc + r0, pc), np.tile(j * pc + r0, pc)
-        rows += [rr, cc]
-        cols += [cc, rr]
-        vals += [-B.ravel(), -B.ravel()]
-    S = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n * pc, n * pc)).tocsc()
+    S = S.tocsc()
     try:
         lu = splu(S)
     except RuntimeError:  # SuperLU: a singular reduced system

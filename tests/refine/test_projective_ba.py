@@ -221,10 +221,14 @@ def test_projective_jacobian_matches_finite_differences():
 
 
 @pytest.mark.parametrize("sparse", [False, True])
-def test_schur_step_equals_the_dense_damped_solve(sparse, monkeypatch):
-    """Both reduced-system solvers, the sparse one (large scenes) with the shared parameters too."""
+@pytest.mark.parametrize("pairs_listed", [True, False])
+def test_schur_step_equals_the_dense_damped_solve(sparse, pairs_listed, monkeypatch):
+    """Both reduced-system solvers, the sparse one (large scenes) with the shared parameters too, and the
+    system from listed pairs of observations or (long tracks) from one sparse product."""
     if sparse:
         monkeypatch.setattr(pr, "DENSE_LIMIT", 0)
+    if not pairs_listed:
+        monkeypatch.setattr(pr, "MAX_OBSERVATION_PAIRS", 0)
     rng = np.random.default_rng(1)
     n_c, n_p, pc, pp, ng = 4, 6, 5, 3, 2
     cam = np.repeat(np.arange(n_c), n_p)
@@ -236,6 +240,7 @@ def test_schur_step_equals_the_dense_damped_solve(sparse, monkeypatch):
     Jc, Jp, Jg = rng.normal(size=(m, 2, pc)), rng.normal(size=(m, 2, pp)), rng.normal(size=(m, 2, ng))
     e = rng.normal(size=(m, 2))
     st = pr._Structure(cam, pt, n_c, n_p)
+    assert (st.pairs is not None) == pairs_listed
     U = st.per_camera(Jc, Jc)
     gc = st.per_camera(Jc, e)
     V = pr._block_sums(st.by_pt, np.matmul(np.swapaxes(Jp, 1, 2), Jp))
@@ -286,3 +291,7 @@ def test_sparse_reduced_system_gives_the_dense_result(monkeypatch):
     sparse = projective_bundle_adjust(P0, X0, tracks, ProjectiveBAOptions(rounds=1))
     assert sparse.iterations == dense.iterations
     np.testing.assert_allclose(sparse.residuals, dense.residuals, atol=1e-6)
+    monkeypatch.setattr(pr, "MAX_OBSERVATION_PAIRS", 0)  # long tracks: the system from one sparse product
+    product = projective_bundle_adjust(P0, X0, tracks, ProjectiveBAOptions(rounds=1))
+    assert product.iterations == dense.iterations
+    np.testing.assert_allclose(product.residuals, dense.residuals, atol=1e-6)
