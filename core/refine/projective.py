@@ -216,6 +216,7 @@ def _huber_weights(e: np.ndarray, huber: float) -> np.ndarray:
 # (1.3 GiB here), and an uncalibrated 1000-camera KITTI trajectory had 227 million. Below it the listed
 # pairs are the faster way: Golden Statue's refine stage took 30.5 s with them and 34.0 s with the product.
 MAX_OBSERVATION_PAIRS = 2 ** 24
+PRODUCT_CHUNK = 2 ** 18  # observations per sparse product there: 8.7 million entries of Zs at a time
 
 
 class _Structure:
@@ -228,7 +229,6 @@ class _Structure:
         self.cam, self.pt, self.n_cams, self.n_points = cam, pt, n_cams, n_points
         self.cam_start = np.searchsorted(cam, np.arange(n_cams + 1)).tolist()
         self.by_pt = csr_matrix((np.ones(m), (pt, np.arange(m))), shape=(n_points, m))
-        self._pattern = None
         self.pairs = None  # (camera i, camera j, start, end) into pair_a / pair_b, when they are listed
         # observation pairs (a, b) of one point with cam[a] < cam[b]
         order = np.lexsort((cam, pt))
@@ -253,16 +253,6 @@ class _Structure:
         uk, st = np.unique(key, return_index=True)
         self.pairs = list(zip((uk // n_cams).tolist(), (uk % n_cams).tolist(), st.tolist(),
                               np.append(st[1:], len(key)).tolist()))
-
-    def camera_rows_pattern(self, pp: int, pc: int) -> tuple[np.ndarray, np.ndarray]:
-        """CSR indices and row pointers of Zs^T (rows: camera i's pc entries; columns: its points' pp
-        entries, in observation order), made once per problem."""
-        if self._pattern is None or self._pattern[0] != (pp, pc):
-            cols = [np.tile((self.pt[a:b, None] * pp + np.arange(pp)).ravel(), pc)
-                    for a, b in zip(self.cam_start[:-1], self.cam_start[1:])]
-            lengths = np.repeat(np.diff(self.cam_start) * pp, pc)
-            self._pattern = ((pp, pc), np.concatenate(cols), np.concatenate([[0], np.cumsum(lengths)]))
-        return self._pattern[1], self._pattern[2]
 
     def per_camera(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
         """sum_k A_k^T B_k over each camera's observations, A (m, r, p), B (m, r[, q])."""
@@ -483,21 +473,26 @@ def _reduced_camera_system(st: _Structure, Zt: np.ndarray, diag: np.ndarray, den
 
     With the pairs listed (st.pairs), one BLAS product per pair of cameras
     that share points gives each off-diagonal block. Without (too many
-    pairs), one sparse product Zs^T Zs, Zs holding each Z_k^T at (its point,
-    its camera): the same work, but memory only for the camera pairs that
-    share points.
+    pairs), sparse products Zs^T Zs, Zs holding each Z_k^T at (its point,
+    its camera), summed over runs of points: the same work, but memory only
+    for the camera pairs that share points and one run's Zs.
     """
     m, pp, pc = Zt.shape
     n = len(diag)
     at = np.arange(n)[:, None] * pc + np.arange(pc)  # (n, pc) the rows of each camera
     if st.pairs is None:
-        indices, indptr = st.camera_rows_pattern(pp, pc)
-        # row (camera i, entry c) holds camera i's observations in order, pp entries each
-        data = np.concatenate([Zt[a:b].transpose(2, 0, 1).ravel() for a, b in zip(st.cam_start[:-1], st.cam_start[1:])])
-        ZsT = csr_matrix((data, indices, indptr), shape=(n * pc, st.n_points * pp))
-        D = csr_matrix((diag.ravel(), (np.repeat(at, pc, axis=1).ravel(), np.tile(at, (1, pc)).ravel())),
+        S = csr_matrix((diag.ravel(), (np.repeat(at, pc, axis=1).ravel(), np.tile(at, (1, pc)).ravel())),
                        shape=(n * pc, n * pc))
-        S = D - ZsT @ ZsT.T.tocsr()
+        # the points in runs of about PRODUCT_CHUNK observations: each run's product is a small temporary
+        order = np.argsort(st.pt, kind="stable")
+        cut = np.searchsorted(st.pt[order], st.pt[order][::PRODUCT_CHUNK][1:], side="left")
+        for k in np.split(order, np.unique(cut)):
+            rows = st.pt[k, None, None] * pp + np.arange(pp)[None, :, None]
+            cols = st.cam[k, None, None] * pc + np.arange(pc)[None, None, :]
+            Zs = csr_matrix((Zt[k].ravel(), (np.broadcast_to(rows, Zt[k].shape).ravel(),
+                                             np.broadcast_to(cols, Zt[k].shape).ravel())),
+                            shape=(st.n_points * pp, n * pc))
+            S = S - (Zs.T @ Zs).tocsr()
         return S.toarray() if dense else S
     diag = diag - st.per_camera(Zt, Zt)
     Z2 = Zt.reshape(m, pp * pc)

@@ -229,6 +229,7 @@ def test_schur_step_equals_the_dense_damped_solve(sparse, pairs_listed, monkeypa
         monkeypatch.setattr(pr, "DENSE_LIMIT", 0)
     if not pairs_listed:
         monkeypatch.setattr(pr, "MAX_OBSERVATION_PAIRS", 0)
+        monkeypatch.setattr(pr, "PRODUCT_CHUNK", 4)  # the products summed over several runs of points
     rng = np.random.default_rng(1)
     n_c, n_p, pc, pp, ng = 4, 6, 5, 3, 2
     cam = np.repeat(np.arange(n_c), n_p)
