@@ -468,10 +468,11 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
             # model keeps the pinhole of its upgrade)
             radial = refine_focal and prior is not None
             _span(progress, at(upgraded), at(mid), f"{name}: bundle adjustment, round 1 of 2")
-            m = resect(clean(bundle_adjust(m, refine_focal=refine_focal, radial=radial, cancel=cancel), max_error_px=4.0))
+            m = resect(clean(bundle_adjust(m, refine_focal=refine_focal, radial=radial, cancel=cancel), max_error_px=4.0,
+                             retriangulate=False))
             _span(progress, at(mid), at(1.0), f"{name}: bundle adjustment, round 2 of 2")
             m = bundle_adjust(m, refine_focal=refine_focal, radial=radial, cancel=cancel)
-            m = clean(m, max_error_px=4.0)
+            m = clean(m, max_error_px=4.0, retriangulate=False)
         abnormal = abnormal_cameras(m)
         if abnormal.any():
             f = np.median(0.5 * (m.K[abnormal, 0, 0] + m.K[abnormal, 1, 1]))
@@ -492,7 +493,7 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
         if kept.n_registered < m.n_registered:
             log.warning("%s: %d camera(s) see fewer than %d of its points and are not registered", name,
                         m.n_registered - kept.n_registered, need)
-            m = clean(kept, max_error_px=4.0)
+            m = clean(kept, max_error_px=4.0, retriangulate=not options.bundle_adjustment)
         if prior is not None and m.metric:  # a copy of info: without BA, m is still the model before BA
             focal = {"prior_px": prior, "final_px": _median_focal(m),
                      "refined_in_ba": bool(refine_focal and options.bundle_adjustment)}

@@ -3,7 +3,7 @@
 A point is kept when it is in front of its cameras (metric models), seen
 under a large enough triangulation angle, and each of its observations
 reprojects within a threshold; observations that fail are dropped and the
-point is triangulated again from the rest. The mean reprojection error of a
+point is triangulated again from the rest (before BA; after it, BA's point stays). The mean reprojection error of a
 model is only meaningful after this: a handful of points behind a camera
 or at infinity can otherwise make it thousands of pixels.
 """
@@ -108,8 +108,14 @@ def triangulation_angles(model: Model, X: np.ndarray) -> np.ndarray:
     return 2.0 * out
 
 
-def clean(model: Model, max_error_px: float = 4.0, min_angle_deg: float = 0.5, rounds: int = 2) -> Model:
-    """A copy of `model` without bad observations and points (see the module docstring)."""
+def clean(model: Model, max_error_px: float = 4.0, min_angle_deg: float = 0.5, rounds: int = 2,
+          retriangulate: bool = True) -> Model:
+    """A copy of `model` without bad observations and points (see the module docstring).
+
+    After BA (`retriangulate=False`) the points that stay keep BA's coordinates: a linear triangulation
+    from the pixels is worse than BA's optimum (a 300-frame KITTI window, tracks of 37 views: 0.97 px
+    mean reprojection error against BA's 0.61).
+    """
     m = model
     for _ in range(rounds):
         if m.tracks.n_tracks == 0:
@@ -129,8 +135,7 @@ def clean(model: Model, max_error_px: float = 4.0, min_angle_deg: float = 0.5, r
         t2 = t2.select(long_enough)
         if colors is not None:
             colors = colors[long_enough]
-        Xh, _ = triangulate(m.P, t2, m.registered)
-        X2 = to_euclidean(Xh)
+        X2 = to_euclidean(triangulate(m.P, t2, m.registered)[0]) if retriangulate else m.points[long_enough]
         good = np.all(np.isfinite(X2), axis=1)
         m = Model(m.names, m.sizes, m.registered, m.P, X2, t2, K=m.K, R=m.R, C=m.C, colors=colors,
                   metric=m.metric, info=m.info)
