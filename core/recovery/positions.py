@@ -135,7 +135,7 @@ def _solve_in_gauge(S, b: np.ndarray, free: np.ndarray, a: np.ndarray, D: float)
     return c.reshape(-1, 3)
 
 
-def _true_angle_minimum(i, j, v, C, X, unseen, free, a, iterations: int = 20, tol: float = 1e-7):
+def _true_angle_minimum(i, j, v, C, X, unseen, free, a, iterations: int = 20, tol: float = 1e-5):
     """Levenberg-Marquardt on the angle residuals themselves, from the reweighted solve's end (see refine_positions).
 
     The reweighted solve holds each weight 1/d^2 at the previous depths, so
@@ -151,7 +151,11 @@ def _true_angle_minimum(i, j, v, C, X, unseen, free, a, iterations: int = 20, to
     true Jacobian, (I - v v^T - r u^T) / d with u the unit offset, the same
     Cauchy factor as the reweighted solve, and the same gauge: camera 0
     fixed, and no step along `a` (free coordinates), the direction to the
-    farthest camera. The points are eliminated per point, as there.
+    farthest camera. The points are eliminated per point, as there. It
+    stops when a step moves the cameras by less than `tol` of their extent:
+    on real KITTI 06 (ten frames) the Cauchy cost kept falling by 0.01 % per
+    step for 20 steps of 1e-6 to 1e-7 of the extent, which cost half a
+    second a run and moved nothing that the solve can resolve.
     """
     n, N = len(C), len(X)
     e, d, r = _angle_residuals(i, j, v, C, X)
