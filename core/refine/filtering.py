@@ -3,9 +3,10 @@
 A point is kept when it is in front of its cameras (metric models), seen
 under a large enough triangulation angle, and each of its observations
 reprojects within a threshold; observations that fail are dropped and the
-point is triangulated again from the rest (before BA; after it, BA's point stays). The mean reprojection error of a
-model is only meaningful after this: a handful of points behind a camera
-or at infinity can otherwise make it thousands of pixels.
+point is triangulated again from the rest (before BA; after it, BA's point
+stays). The mean reprojection error of a model is only meaningful after
+this: a handful of points behind a camera or at infinity can otherwise make
+it thousands of pixels.
 """
 
 from __future__ import annotations
