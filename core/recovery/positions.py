@@ -118,12 +118,17 @@ def _sum_blocks(index: np.ndarray, blocks: np.ndarray, size: int) -> np.ndarray:
     return out.reshape((size,) + blocks.shape[1:])
 
 
-def _reduced_system(i, j, Q, Hxx_inv, n: int, N: int):
-    """Hcx and the cameras' 3n x 3n system S = Hcc - Hcx Hxx^-1 Hxc, the points eliminated per point."""
-    Hcx = _block_sparse(i, j, -Q, (3 * n, 3 * N))
+def _coupling_blocks(i, j, Q, n: int, N: int):
+    """Hcx and Hcc of the normal equations, from each observation's 3x3 block Q (d/dC = -d/dX)."""
+    return _block_sparse(i, j, -Q, (3 * n, 3 * N)), _block_sparse(i, i, Q, (3 * n, 3 * n))
+
+
+def _reduced_system(Hcx, Hcc, Hxx_inv):
+    """Hxx^-1 as a sparse matrix and the cameras' 3n x 3n system S = Hcc - Hcx Hxx^-1 Hxc: the points
+    eliminated per point."""
+    N = len(Hxx_inv)
     Hinv = _block_sparse(np.arange(N), np.arange(N), Hxx_inv, (3 * N, 3 * N))
-    S = _block_sparse(i, i, Q, (3 * n, 3 * n)) - Hcx @ Hinv @ Hcx.T
-    return Hcx, Hinv, S
+    return Hinv, Hcc - Hcx @ Hinv @ Hcx.T
 
 
 def _solve_in_gauge(S, b: np.ndarray, free: np.ndarray, a: np.ndarray, D: float) -> np.ndarray:
@@ -172,10 +177,11 @@ def _true_angle_minimum(i, j, v, C, X, unseen, free, a, iterations: int = 20, to
         g = w[:, None] * np.einsum("kai,ka->ki", J, r)
         Hxx, gx = _sum_blocks(j, Q, N), _sum_blocks(j, g, N)
         gc = -_sum_blocks(i, g, n)
+        Hcx, Hcc = _coupling_blocks(i, j, Q, n, N)  # the same for every damping tried below
         level = float(np.mean(np.trace(Hxx, axis1=1, axis2=2))) + 1e-300
         while True:
             Hxx_inv = np.linalg.inv(Hxx + (damping + 1e-12) * level * np.eye(3))
-            Hcx, Hinv, S = _reduced_system(i, j, Q, Hxx_inv, n, N)
+            Hinv, S = _reduced_system(Hcx, Hcc, Hxx_inv)
             S = S + damping * float(S.diagonal().mean()) * sp.identity(3 * n)
             dc = _solve_in_gauge(S, Hcx @ (Hinv @ gx.ravel()) - gc.ravel(), free, a, 0.0)
             dx = -np.einsum("kij,kj->ki", Hxx_inv, gx + (Hcx.T @ dc.ravel()).reshape(N, 3))
@@ -244,7 +250,8 @@ def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks
         Hxx += mu * np.eye(3)
         Hxx_inv = np.linalg.inv(Hxx)
         pull = mu * X
-        Hcx, Hinv, S = _reduced_system(i, j, Q, Hxx_inv, n, N)
+        Hcx, Hcc = _coupling_blocks(i, j, Q, n, N)
+        Hinv, S = _reduced_system(Hcx, Hcc, Hxx_inv)
         eps = 1e-9 * float(S.diagonal().mean())  # the same faint pull for cameras left without observations
         S = S + eps * sp.identity(3 * n)
         c = _solve_in_gauge(S, eps * C.ravel() - Hcx @ (Hinv @ pull.ravel()), free, a, D)

@@ -34,7 +34,8 @@ Why it is built this way:
   faster than stacked per-observation-pair products on a Sphinx-sized
   problem. Listing the pairs of observations costs memory with the square
   of the tracks' lengths, so past MAX_OBSERVATION_PAIRS the system comes from
-  one sparse product instead. Everything per observation or per point is batched numpy; the
+  sparse products over runs of points instead. Everything per observation or
+  per point is batched numpy; the
   only Python loops run over cameras, camera pairs and iterations.
 - Measured alternatives (tests/refine/bench_projective.py, 20 cameras, 5000
   points): this solver 0.9 s to 1.05 px; scipy.optimize.least_squares (trf,
@@ -211,8 +212,8 @@ def _huber_weights(e: np.ndarray, huber: float) -> np.ndarray:
     return np.where(n <= huber, 1.0, huber / np.maximum(n, 1e-300))
 
 
-# Beyond this many pairs of observations of one point, the reduced camera system comes from one sparse
-# product instead of a product per camera pair over listed pairs: the list takes about 80 bytes a pair
+# Beyond this many pairs of observations of one point, the reduced camera system comes from sparse
+# products over runs of points instead of a product per camera pair over listed pairs: the list takes about 80 bytes a pair
 # (1.3 GiB here), and an uncalibrated 1000-camera KITTI trajectory had 227 million. Below it the listed
 # pairs are the faster way: Golden Statue's refine stage took 30.5 s with them and 34.0 s with the product.
 MAX_OBSERVATION_PAIRS = 2 ** 24
@@ -230,11 +231,14 @@ class _Structure:
         self.cam_start = np.searchsorted(cam, np.arange(n_cams + 1)).tolist()
         self.by_pt = csr_matrix((np.ones(m), (pt, np.arange(m))), shape=(n_points, m))
         self.pairs = None  # (camera i, camera j, start, end) into pair_a / pair_b, when they are listed
+        self.point_runs = None  # else: the observations of runs of whole points, about PRODUCT_CHUNK each
         # observation pairs (a, b) of one point with cam[a] < cam[b]
         order = np.lexsort((cam, pt))
         p_sorted = pt[order]
         counts = np.bincount(p_sorted, minlength=n_points)
         if int(np.sum(counts * (counts - 1) // 2)) > MAX_OBSERVATION_PAIRS:
+            cut = np.searchsorted(p_sorted, p_sorted[::PRODUCT_CHUNK][1:], side="left")  # never inside a point
+            self.point_runs = np.split(order, np.unique(cut))
             return
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         L = counts[p_sorted]  # track length of each (sorted) observation
@@ -480,13 +484,10 @@ def _reduced_camera_system(st: _Structure, Zt: np.ndarray, diag: np.ndarray, den
     m, pp, pc = Zt.shape
     n = len(diag)
     at = np.arange(n)[:, None] * pc + np.arange(pc)  # (n, pc) the rows of each camera
+    diag_rows, diag_cols = np.repeat(at, pc, axis=1).ravel(), np.tile(at, (1, pc)).ravel()
     if st.pairs is None:
-        S = csr_matrix((diag.ravel(), (np.repeat(at, pc, axis=1).ravel(), np.tile(at, (1, pc)).ravel())),
-                       shape=(n * pc, n * pc))
-        # the points in runs of about PRODUCT_CHUNK observations: each run's product is a small temporary
-        order = np.argsort(st.pt, kind="stable")
-        cut = np.searchsorted(st.pt[order], st.pt[order][::PRODUCT_CHUNK][1:], side="left")
-        for k in np.split(order, np.unique(cut)):
+        S = csr_matrix((diag.ravel(), (diag_rows, diag_cols)), shape=(n * pc, n * pc))
+        for k in st.point_runs:  # each run's product is a small temporary
             rows = st.pt[k, None, None] * pp + np.arange(pp)[None, :, None]
             cols = st.cam[k, None, None] * pc + np.arange(pc)[None, None, :]
             Zs = csr_matrix((Zt[k].ravel(), (np.broadcast_to(rows, Zt[k].shape).ravel(),
@@ -508,7 +509,7 @@ def _reduced_camera_system(st: _Structure, Zt: np.ndarray, diag: np.ndarray, den
             S[j * pc:(j + 1) * pc, i * pc:(i + 1) * pc] = -B.T
         return S
     r0 = np.arange(pc)
-    rows, cols, vals = [np.repeat(at, pc, axis=1).ravel()], [np.tile(at, (1, pc)).ravel()], [diag.ravel()]
+    rows, cols, vals = [diag_rows], [diag_cols], [diag.ravel()]
     for (i, j, _s, _t), B in zip(st.pairs, blocks):
         rr, cc = np.repeat(i * pc + r0, pc), np.tile(j * pc + r0, pc)
         rows += [rr, cc]
