@@ -159,8 +159,29 @@ def triplet_correspondences(tracks: Tracks, triplets: np.ndarray, max_per_triple
     # Golden Statue's 733 triplets, 537 of them virtual, they were 88 % of the lookups
     seen = np.diff(first_obs_by_image) > 0
     counts = np.where(seen[t].all(axis=1), ends - starts, 0)
-    owner = np.repeat(np.arange(len(t)), counts)
-    pos = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(starts, counts)
+    rng = np.random.default_rng(seed)
+    # triplets a bounded number of candidates at a time (each has its first image's observations: millions
+    # on a long trajectory); the random draws follow one stream, so the result is that of one pass
+    ends_at = np.cumsum(counts)
+    cuts = np.unique(np.r_[0, np.searchsorted(ends_at, np.arange(1, ends_at[-1] // CANDIDATES + 1) * CANDIDATES,
+                                              side="right"), len(t)]) if len(t) else np.zeros(1, int)
+    parts = [_triplet_matches(tracks, t, order, skey, T, starts, counts, lo, hi, max_per_triplet, rng)
+             for lo, hi in zip(cuts[:-1], cuts[1:])]
+    if not parts:
+        return np.zeros(0, int), np.zeros((0, 3), int)
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+CANDIDATES = 2 ** 22  # candidate observations per pass of triplet_correspondences
+
+
+def _triplet_matches(tracks: Tracks, t: np.ndarray, order, skey, T: int, starts, counts, lo: int, hi: int,
+                     max_per_triplet: int, rng) -> tuple[np.ndarray, np.ndarray]:
+    """triplet_correspondences for triplets lo to hi: the tracks of each triplet's first image, looked up in its
+    other two."""
+    counts = counts[lo:hi]
+    owner = np.repeat(np.arange(lo, hi), counts)
+    pos = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(starts[lo:hi], counts)
     obs_a = order[pos]
     trk = tracks.track[obs_a]
 
@@ -175,13 +196,12 @@ def triplet_correspondences(tracks: Tracks, triplets: np.ndarray, max_per_triple
     ok = (obs_b >= 0) & (obs_c >= 0)
     owner, obs = owner[ok], np.stack([obs_a[ok], obs_b[ok], obs_c[ok]], axis=1)
     if max_per_triplet and len(owner):
-        rng = np.random.default_rng(seed)
         r = rng.random(len(owner))
         # owner is sorted and r < 1, so one sort of owner + r orders each triplet's matches by r (4.6 times
         # faster than lexsort on Golden Statue's 3.7 million)
         o = np.argsort(owner + r, kind="stable")
         owner, obs = owner[o], obs[o]
-        size = np.bincount(owner, minlength=len(t))
+        size = np.bincount(owner - lo, minlength=hi - lo)
         keep = np.arange(len(owner)) - np.repeat(np.cumsum(size) - size, size) < max_per_triplet
         owner, obs = owner[keep], obs[keep]
     return owner, obs

@@ -12,6 +12,11 @@ import numpy as np
 from ..tracks import Tracks
 
 
+# Observations per pass: each holds about 400 bytes of temporaries (its camera, two DLT rows and their
+# outer products), so 2^18 of them take about 100 MiB, where 10 million at once took 7 GiB.
+CHUNK = 2 ** 18
+
+
 def triangulate(P: np.ndarray, tracks: Tracks, registered: np.ndarray | None = None,
                 N: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Homogeneous points (n_tracks, 4) and how many registered views each used.
@@ -21,10 +26,22 @@ def triangulate(P: np.ndarray, tracks: Tracks, registered: np.ndarray | None = N
     """
     if registered is None:
         registered = np.all(np.isfinite(P), axis=(1, 2))
-    m = registered[tracks.image]
-    img, trk, xy = tracks.image[m], tracks.track[m], tracks.xy[m]
+    m = np.flatnonzero(registered[tracks.image])
     Pn = P if N is None else N @ P
     Pn = Pn / np.maximum(np.linalg.norm(Pn, axis=(1, 2), keepdims=True), 1e-300)
+    A = np.zeros((tracks.n_tracks, 16))
+    for lo in range(0, len(m), CHUNK):  # the normal matrices' sums, a bounded number of observations at a time
+        obs = m[lo:lo + CHUNK]
+        A += _normal_rows(Pn, tracks.image[obs], tracks.track[obs], tracks.xy[obs], N, tracks.n_tracks)
+    _, v = np.linalg.eigh(A.reshape(-1, 4, 4))
+    X = v[:, :, 0]
+    views = np.bincount(tracks.track[m], minlength=tracks.n_tracks)
+    return X, views
+
+
+def _normal_rows(Pn: np.ndarray, img: np.ndarray, trk: np.ndarray, xy: np.ndarray, N: np.ndarray | None,
+                 n_tracks: int) -> np.ndarray:
+    """(n_tracks, 16) sums of the observations' DLT rows' outer products, per track."""
     x = xy if N is None else (np.einsum("kij,kj->ki", N[img], np.c_[xy, np.ones(len(xy))]))[:, :2]
     Po = Pn[img]
     r1 = x[:, 0:1] * Po[:, 2] - Po[:, 0]
@@ -32,13 +49,10 @@ def triangulate(P: np.ndarray, tracks: Tracks, registered: np.ndarray | None = N
     r1 /= np.maximum(np.linalg.norm(r1, axis=1, keepdims=True), 1e-300)
     r2 /= np.maximum(np.linalg.norm(r2, axis=1, keepdims=True), 1e-300)
     outer = (r1[:, :, None] * r1[:, None, :] + r2[:, :, None] * r2[:, None, :]).reshape(-1, 16)
-    A = np.zeros((tracks.n_tracks, 16))
+    A = np.empty((n_tracks, 16))
     for k in range(16):  # 16 bincounts: vectorised over observations
-        A[:, k] = np.bincount(trk, weights=outer[:, k], minlength=tracks.n_tracks)
-    _, v = np.linalg.eigh(A.reshape(-1, 4, 4))
-    X = v[:, :, 0]
-    views = np.bincount(trk, minlength=tracks.n_tracks)
-    return X, views
+        A[:, k] = np.bincount(trk, weights=outer[:, k], minlength=n_tracks)
+    return A
 
 
 def to_euclidean(Xh: np.ndarray) -> np.ndarray:
@@ -52,7 +66,17 @@ def to_euclidean(Xh: np.ndarray) -> np.ndarray:
 
 def depths(P: np.ndarray, Xh: np.ndarray, image: np.ndarray, track: np.ndarray) -> np.ndarray:
     """Signed depth of each observation: positive in front of a metric camera P = K R [I | -C]."""
-    A = P[image, :, :3]
-    w = np.einsum("kj,kj->k", P[image, 2], Xh[track])
-    s = np.sign(np.linalg.det(A)) * np.sign(Xh[track, 3])
-    return s * w / np.maximum(np.linalg.norm(A[:, 2], axis=1), 1e-300)
+    A = P[:, :, :3]
+    with np.errstate(invalid="ignore"):  # unregistered cameras are NaN
+        scale = np.sign(np.linalg.det(A)) / np.maximum(np.linalg.norm(A[:, 2], axis=1), 1e-300)
+    row = P[:, 2] * scale[:, None]  # per camera, so that an observation gathers 4 numbers, not 12
+
+    def part(s: slice) -> np.ndarray:
+        X = Xh[track[s]]
+        return np.sign(X[:, 3]) * np.einsum("kj,kj->k", row[image[s]], X)
+    return in_chunks(part, len(image))
+
+
+def in_chunks(f, n: int) -> np.ndarray:
+    """`f(s)` over consecutive slices s of range(n), CHUNK long, joined: per-observation work in bounded memory."""
+    return np.concatenate([f(slice(lo, lo + CHUNK)) for lo in range(0, n, CHUNK)]) if n else f(slice(0, 0))

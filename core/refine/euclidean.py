@@ -7,6 +7,9 @@ point stays fixed unless asked, since it is poorly constrained.
 `pycolmap.bundle_adjustment` fixes the gauge itself and takes a
 cancellation token, which a watcher thread trips when `cancel()` says so
 (Ceres releases the GIL, so the watcher runs).
+
+Cameras and points are solved jointly on at most the views of each track
+that MAX_COUPLING allows; the points are then refined alone on all views.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import numpy as np
 from ..errors import Cancelled, ReconstructionError
 from ..io.colmap_model import from_pycolmap, to_pycolmap
 from ..model import Model
+from ..tracks import Tracks
 
 LOSSES = ("cauchy", "huber", "soft_l1", "trivial")
 
@@ -41,6 +45,36 @@ MAX_DIRECT_SOLVER_IMAGES = int(np.sqrt(SCHUR_MEMORY_BYTES / 8.0) // 6)  # 2730
 # and a second at 1e-8 (590 px again). So refining intrinsics keeps 1e-8 in every round.
 FUNCTION_TOLERANCE = 1e-6
 FUNCTION_TOLERANCE_INTRINSICS = 1e-8
+
+
+# An observation couples its camera, through its point, with every other view of the track: the Schur
+# complement that Ceres forms each iteration costs the sum of the squared track lengths, not the number of
+# observations. So the joint solve keeps the views of each track to at most K, for the largest K whose
+# observation-weighted mean track length sum(min(k, K)^2) / sum(min(k, K)) is at most MAX_COUPLING; the
+# solve then costs at most MAX_COUPLING camera pairs per observation, linear in the observations. The views
+# kept are spread along the track, its ends included, so that it still ties its span; the points are then
+# refined alone on all their views (cameras held: nothing couples, the cost is linear). The bound sits above
+# the 300- and 500-frame KITTI windows of the benchmarks (40 and 45), which stay exact; a 2000-frame KITTI
+# trajectory that returns to its streets has 95 (tracks of up to 202 views) and 36 s per iteration exactly.
+MAX_COUPLING = 50
+
+
+def joint_views_per_track(lengths: np.ndarray, max_coupling: float = MAX_COUPLING) -> int | None:
+    """The largest views-per-track cap that keeps the joint solve's coupling within `max_coupling`; None when
+    the tracks already do."""
+    k = np.asarray(lengths, float)
+    k = k[k >= 2]
+
+    def coupling(cap: float) -> float:
+        c = np.minimum(k, cap)
+        return float((c ** 2).sum() / max(c.sum(), 1.0))
+    if not len(k) or coupling(k.max()) <= max_coupling:
+        return None
+    lo, hi = 2, int(k.max())  # coupling(lo) <= max_coupling < coupling(hi), and coupling grows with the cap
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if coupling(mid) <= max_coupling else (lo, mid)
+    return lo
 
 
 def _run_cancellable(solve, token, cancel) -> None:
@@ -84,7 +118,7 @@ def shares_intrinsics(model: Model) -> bool:
 def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool | None = None,
                   loss: str = "cauchy", loss_scale_px: float = 1.0, max_iterations: int = 100,
                   refine_principal_point: bool = False, radial: bool = False, num_threads: int = -1,
-                  cancel=None) -> Model:
+                  max_coupling: float = MAX_COUPLING, cancel=None) -> Model:
     """The refined copy of a metric `model`: K (if asked), R, C, P and points.
 
     `shared_focal` (default: when every registered image has the same K)
@@ -92,12 +126,11 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
     refines a lens's radial term too (COLMAP's SIMPLE_RADIAL: one focal
     length, square pixels, one k), starting from the model's own or 0: a
     real lens's distortion would otherwise pull the focal length away from
-    the truth. `cancel()` is polled every 0.1 s while Ceres runs and stops
+    the truth. The joint solve sees as many views of each track as
+    `max_coupling` allows (see MAX_COUPLING). `cancel()` is polled every 0.1 s while Ceres runs and stops
     it (raising Cancelled). `info["bundle_adjustment"]` records the errors
     before and after.
     """
-    import pycolmap
-
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {', '.join(LOSSES)}")
     reg = np.flatnonzero(model.registered)
@@ -107,27 +140,32 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
         shared_focal = shares_intrinsics(model)
     if radial and model.info.get("radial") is None:
         model = replace(model, info=dict(model.info, radial=np.zeros(model.n_images)))
-    rec = to_pycolmap(model, shared_camera=shared_focal)
+    t = model.tracks
+    seen = model.registered[t.image]
+    t = Tracks(t.track[seen], t.image[seen], t.keypoint[seen], t.xy[seen], t.n_tracks)
+    cap = joint_views_per_track(t.lengths, max_coupling)
+    joint = cap is None  # every view in one solve
+    rec = to_pycolmap(model if joint else replace(model, tracks=t.thinned(cap)), shared_camera=shared_focal)
     if rec.num_points3D() == 0:
         raise ReconstructionError("bundle adjustment needs points seen by two registered cameras")
 
-    options = pycolmap.BundleAdjustmentOptions()
+    intrinsics = refine_focal or refine_principal_point or radial
+    options = _options(loss, loss_scale_px, max_iterations, num_threads,
+                       FUNCTION_TOLERANCE_INTRINSICS if intrinsics else FUNCTION_TOLERANCE)
     options.refine_focal_length = bool(refine_focal)
     options.refine_principal_point = bool(refine_principal_point)
     options.refine_extra_params = bool(radial)
-    options.print_summary = False
-    options.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, loss.upper())
-    options.ceres.loss_function_scale = float(loss_scale_px)
-    options.ceres.solver_options.max_num_iterations = int(max_iterations)
-    options.ceres.solver_options.num_threads = int(num_threads)
-    intrinsics = refine_focal or refine_principal_point or radial
-    options.ceres.solver_options.function_tolerance = FUNCTION_TOLERANCE_INTRINSICS if intrinsics else FUNCTION_TOLERANCE
-    options.ceres.max_num_images_direct_sparse_cpu_solver = MAX_DIRECT_SOLVER_IMAGES
 
     before = model.mean_reprojection_error()
-    token = pycolmap.CancellationToken()
-    _run_cancellable(lambda: pycolmap.bundle_adjustment(rec, options, token), token, cancel)
-    out = from_pycolmap(rec, model)
+    _solve(rec, options, cancel)
+    out = from_pycolmap(rec, model)  # every track's observations, undistorted again with the refined lens
+    if not joint:  # the points on all their views, the cameras held
+        rec = to_pycolmap(out, shared_camera=shared_focal)
+        options = _options(loss, loss_scale_px, max_iterations, num_threads, FUNCTION_TOLERANCE)
+        options.refine_rig_from_world = False
+        options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
+        _solve(rec, options, cancel)
+        out = from_pycolmap(rec, out)
     after = out.mean_reprojection_error()
     if not np.isfinite(after):
         raise ReconstructionError("bundle adjustment diverged")
@@ -135,5 +173,27 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
         "mean_reprojection_error_px_before": before, "mean_reprojection_error_px_after": after,
         "loss": loss, "loss_scale_px": loss_scale_px,
         "refine_focal": bool(refine_focal), "shared_focal": bool(shared_focal), "radial": bool(radial),
+        "joint_views_per_track": cap,
     }
     return out
+
+
+def _options(loss: str, loss_scale_px: float, max_iterations: int, num_threads: int, function_tolerance: float):
+    import pycolmap
+
+    options = pycolmap.BundleAdjustmentOptions()
+    options.print_summary = False
+    options.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, loss.upper())
+    options.ceres.loss_function_scale = float(loss_scale_px)
+    options.ceres.solver_options.max_num_iterations = int(max_iterations)
+    options.ceres.solver_options.num_threads = int(num_threads)
+    options.ceres.solver_options.function_tolerance = function_tolerance
+    options.ceres.max_num_images_direct_sparse_cpu_solver = MAX_DIRECT_SOLVER_IMAGES
+    return options
+
+
+def _solve(rec, options, cancel) -> None:
+    import pycolmap
+
+    token = pycolmap.CancellationToken()
+    _run_cancellable(lambda: pycolmap.bundle_adjustment(rec, options, token), token, cancel)

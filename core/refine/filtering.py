@@ -17,7 +17,7 @@ import numpy as np
 
 from ..geometry import through_lens
 from ..model import Model
-from ..recovery.triangulate import depths, to_euclidean, triangulate
+from ..recovery.triangulate import depths, in_chunks, to_euclidean, triangulate
 from ..tracks import Tracks
 
 
@@ -28,10 +28,13 @@ def observation_errors(model: Model, X: np.ndarray) -> np.ndarray:
 def pixel_errors(P: np.ndarray, t, X: np.ndarray) -> np.ndarray:
     """Reprojection error of every observation of `t` (inf where it cannot be projected)."""
     Xh = np.c_[X, np.ones(len(X))]
-    x = np.einsum("kij,kj->ki", P[t.image], Xh[t.track])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        e = np.linalg.norm(x[:, :2] / x[:, 2:] - t.xy, axis=1)
-    return np.where(np.isfinite(e), e, np.inf)
+
+    def part(s: slice) -> np.ndarray:
+        x = np.einsum("kij,kj->ki", P[t.image[s]], Xh[t.track[s]])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = np.linalg.norm(x[:, :2] / x[:, 2:] - t.xy[s], axis=1)
+        return np.where(np.isfinite(e), e, np.inf)
+    return in_chunks(part, len(t.track))
 
 
 def pinhole_pixels(t: Tracks, K: np.ndarray | None, radial: np.ndarray | None) -> np.ndarray:

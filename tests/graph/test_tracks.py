@@ -1,5 +1,6 @@
 """Tracks from pairwise matches: a wrong match that chains two points' tracks costs only itself."""
 
+import itertools
 from dataclasses import replace
 
 import numpy as np
@@ -122,3 +123,20 @@ def test_triplet_correspondences_keep_a_seeded_random_subset_of_each_triplet():
         assert len({tuple(r) for r in mine}) == len(mine)
     # the picks are spread over the triplet's matches, not the first 20 of them
     assert np.max(t.track[obs[owner == 0][:, 0]]) > np.sort(t.track[all_obs[all_owner == 0][:, 0]])[19]
+
+
+def test_triplet_correspondences_in_bounded_passes_are_those_of_one_pass(monkeypatch):
+    """Many triplets, a few candidates per pass: the same matches and the same random picks."""
+    import core.tracks as tracks_module
+
+    rng = np.random.default_rng(5)
+    t = _random_tracks(rng, n_images=8)
+    triplets = np.array(list(itertools.combinations(range(8), 3)))
+    for cap in (0, 25):
+        whole = triplet_correspondences(t, triplets, max_per_triplet=cap, seed=3)
+        monkeypatch.setattr(tracks_module, "CANDIDATES", 500)
+        parts = triplet_correspondences(t, triplets, max_per_triplet=cap, seed=3)
+        monkeypatch.undo()
+        assert len(whole[0]) > 1000
+        np.testing.assert_array_equal(parts[0], whole[0])
+        np.testing.assert_array_equal(parts[1], whole[1])

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from core.errors import Cancelled
+from core.evaluate import pose_errors
 from core.geometry import projection_from_pose, rotation_about
 from core.tracks import Tracks
 from core.model import Model
-from core.refine.euclidean import bundle_adjust
+from core.refine.euclidean import bundle_adjust, joint_views_per_track
 from core.synthetic import SceneOptions, make_scene
 
 
@@ -49,6 +50,29 @@ def test_perturbed_scene_converges_to_zero_reprojection_error():
     assert out.info["bundle_adjustment"]["mean_reprojection_error_px_before"] > 3.0
     np.testing.assert_allclose(out.K, p.K)  # focal not refined unless asked
     np.testing.assert_allclose(out.P[2], projection_from_pose(out.K[2], out.R[2], out.C[2]))
+
+
+def test_the_views_cap_bounds_the_coupling_and_leaves_short_tracks_whole():
+    assert joint_views_per_track(np.array([2, 5, 40, 50])) is None
+    lengths = np.r_[np.full(1000, 10), np.full(10, 500)]
+    cap = joint_views_per_track(lengths, max_coupling=50)
+    coupling = lambda c: (np.minimum(lengths, c) ** 2).sum() / np.minimum(lengths, c).sum()  # noqa: E731
+    assert coupling(cap) <= 50 < coupling(cap + 1)
+
+
+def test_long_tracks_solved_on_fewer_views_still_converge_and_keep_every_observation():
+    """A joint solve on a few views per track (forced by a low coupling bound), then the points on all views:
+    noise-free, back to the truth; every observation still in the model, every point fit to all of them."""
+    m, _ = _model(n=12, n_points=2000, seed=4)
+    p = _perturb(m, seed=2, rot_deg=0.1, shift=0.02)
+    assert np.median(m.tracks.lengths) > 4
+    out = bundle_adjust(p, max_coupling=4.0)
+    assert out.info["bundle_adjustment"]["joint_views_per_track"] is not None
+    assert len(out.tracks.track) == len(m.tracks.track)
+    assert out.mean_reprojection_error() < 1e-4
+    assert pose_errors(out.R, out.C, out.registered, m.R, m.C).mean_position < 1e-5 * np.ptp(m.C, axis=0).max()
+    whole = bundle_adjust(p)
+    assert whole.info["bundle_adjustment"]["joint_views_per_track"] is None
 
 
 def test_shared_focal_is_refined_for_self_calibration():
