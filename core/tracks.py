@@ -38,6 +38,10 @@ class Tracks:
     def lengths(self) -> np.ndarray:
         return np.bincount(self.track, minlength=self.n_tracks)
 
+    def observations(self, keep: np.ndarray) -> "Tracks":
+        """Keep the observations flagged in the boolean mask `keep`; the tracks keep their numbers."""
+        return Tracks(self.track[keep], self.image[keep], self.keypoint[keep], self.xy[keep], self.n_tracks)
+
     def select(self, keep_tracks: np.ndarray) -> "Tracks":
         """Keep the tracks flagged in the boolean mask `keep_tracks`, renumbered."""
         remap = -np.ones(self.n_tracks, dtype=int)
@@ -47,8 +51,7 @@ class Tracks:
 
     def restrict_images(self, images: np.ndarray, min_length: int = 2) -> "Tracks":
         """Drop observations outside `images` (a boolean mask over images), then short tracks."""
-        m = images[self.image]
-        t = Tracks(self.track[m], self.image[m], self.keypoint[m], self.xy[m], self.n_tracks)
+        t = self.observations(images[self.image])
         return t.select(t.lengths >= min_length)
 
     def thinned(self, max_views: int) -> "Tracks":
@@ -64,8 +67,7 @@ class Tracks:
         r[order] = np.arange(len(order)) - start[self.track[order]]
         n, m = L[self.track].astype(np.int64) - 1, max(int(max_views), 2) - 1
         k = (r * m + n // 2) // np.maximum(n, 1)  # the nearest of m + 1 evenly spaced ranks, then back
-        keep = (n <= m) | ((k * n + m // 2) // m == r)
-        return Tracks(self.track[keep], self.image[keep], self.keypoint[keep], self.xy[keep], self.n_tracks)
+        return self.observations((n <= m) | ((k * n + m // 2) // m == r))
 
     def visibility(self, n_images: int) -> np.ndarray:
         """Dense (n_images, n_tracks) observation index, -1 where not seen."""
@@ -137,6 +139,9 @@ def _closes_triangle(a: np.ndarray, b: np.ndarray, n_nodes: int, chunk: int = 50
     return out
 
 
+CANDIDATES = 2 ** 22  # candidate observations per pass of triplet_correspondences
+
+
 def triplet_correspondences(tracks: Tracks, triplets: np.ndarray, max_per_triplet: int = 300,
                             seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """3-view correspondences of each triplet: tracks seen in all three of its images.
@@ -160,51 +165,43 @@ def triplet_correspondences(tracks: Tracks, triplets: np.ndarray, max_per_triple
     seen = np.diff(first_obs_by_image) > 0
     counts = np.where(seen[t].all(axis=1), ends - starts, 0)
     rng = np.random.default_rng(seed)
+
+    def matches(lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+        """Those of triplets lo to hi: the tracks of each one's first image, looked up in its other two."""
+        n = counts[lo:hi]
+        owner = np.repeat(np.arange(lo, hi), n)
+        pos = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n) + np.repeat(starts[lo:hi], n)
+        obs_a = order[pos]
+        trk = tracks.track[obs_a]
+
+        def lookup(img):
+            k = img.astype(np.int64) * T + trk
+            p = np.minimum(np.searchsorted(skey, k), len(skey) - 1)
+            return np.where(skey[p] == k, order[p], -1)
+
+        obs_b = lookup(t[owner, 1])
+        obs_c = lookup(t[owner, 2])
+        ok = (obs_b >= 0) & (obs_c >= 0)
+        owner, obs = owner[ok], np.stack([obs_a[ok], obs_b[ok], obs_c[ok]], axis=1)
+        if max_per_triplet and len(owner):
+            r = rng.random(len(owner))
+            # owner is sorted and r < 1, so one sort of owner + r orders each triplet's matches by r (4.6 times
+            # faster than lexsort on Golden Statue's 3.7 million)
+            o = np.argsort(owner + r, kind="stable")
+            owner, obs = owner[o], obs[o]
+            size = np.bincount(owner - lo, minlength=hi - lo)
+            keep = np.arange(len(owner)) - np.repeat(np.cumsum(size) - size, size) < max_per_triplet
+            owner, obs = owner[keep], obs[keep]
+        return owner, obs
+
     # triplets a bounded number of candidates at a time (each has its first image's observations: millions
     # on a long trajectory); the random draws follow one stream, so the result is that of one pass
-    ends_at = np.cumsum(counts)
-    cuts = np.unique(np.r_[0, np.searchsorted(ends_at, np.arange(1, ends_at[-1] // CANDIDATES + 1) * CANDIDATES,
-                                              side="right"), len(t)]) if len(t) else np.zeros(1, int)
-    parts = [_triplet_matches(tracks, t, order, skey, T, starts, counts, lo, hi, max_per_triplet, rng)
-             for lo, hi in zip(cuts[:-1], cuts[1:])]
+    cuts = np.unique(np.r_[0, np.searchsorted(np.cumsum(counts), np.arange(CANDIDATES, int(counts.sum()), CANDIDATES),
+                                              side="right"), len(t)])
+    parts = [matches(lo, hi) for lo, hi in zip(cuts[:-1], cuts[1:])]
     if not parts:
         return np.zeros(0, int), np.zeros((0, 3), int)
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
-
-
-CANDIDATES = 2 ** 22  # candidate observations per pass of triplet_correspondences
-
-
-def _triplet_matches(tracks: Tracks, t: np.ndarray, order, skey, T: int, starts, counts, lo: int, hi: int,
-                     max_per_triplet: int, rng) -> tuple[np.ndarray, np.ndarray]:
-    """triplet_correspondences for triplets lo to hi: the tracks of each triplet's first image, looked up in its
-    other two."""
-    counts = counts[lo:hi]
-    owner = np.repeat(np.arange(lo, hi), counts)
-    pos = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(starts[lo:hi], counts)
-    obs_a = order[pos]
-    trk = tracks.track[obs_a]
-
-    def lookup(img):
-        k = img.astype(np.int64) * T + trk
-        p = np.minimum(np.searchsorted(skey, k), len(skey) - 1)
-        hit = skey[p] == k
-        return np.where(hit, order[p], -1)
-
-    obs_b = lookup(t[owner, 1])
-    obs_c = lookup(t[owner, 2])
-    ok = (obs_b >= 0) & (obs_c >= 0)
-    owner, obs = owner[ok], np.stack([obs_a[ok], obs_b[ok], obs_c[ok]], axis=1)
-    if max_per_triplet and len(owner):
-        r = rng.random(len(owner))
-        # owner is sorted and r < 1, so one sort of owner + r orders each triplet's matches by r (4.6 times
-        # faster than lexsort on Golden Statue's 3.7 million)
-        o = np.argsort(owner + r, kind="stable")
-        owner, obs = owner[o], obs[o]
-        size = np.bincount(owner - lo, minlength=hi - lo)
-        keep = np.arange(len(owner)) - np.repeat(np.cumsum(size) - size, size) < max_per_triplet
-        owner, obs = owner[keep], obs[keep]
-    return owner, obs
 
 
 MIN_SHARED_POINTS = 5  # the points a calibrated relative pose needs: fewer leave two cameras' frames untied

@@ -22,7 +22,6 @@ import numpy as np
 from ..errors import Cancelled, ReconstructionError
 from ..io.colmap_model import from_pycolmap, to_pycolmap
 from ..model import Model
-from ..tracks import Tracks
 
 LOSSES = ("cauchy", "huber", "soft_l1", "trivial")
 
@@ -127,9 +126,9 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
     length, square pixels, one k), starting from the model's own or 0: a
     real lens's distortion would otherwise pull the focal length away from
     the truth. The joint solve sees as many views of each track as
-    `max_coupling` allows (see MAX_COUPLING). `cancel()` is polled every 0.1 s while Ceres runs and stops
-    it (raising Cancelled). `info["bundle_adjustment"]` records the errors
-    before and after.
+    `max_coupling` allows (see MAX_COUPLING). `cancel()` is polled every
+    0.1 s while Ceres runs and stops it (raising Cancelled).
+    `info["bundle_adjustment"]` records the errors before and after.
     """
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {', '.join(LOSSES)}")
@@ -140,9 +139,7 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
         shared_focal = shares_intrinsics(model)
     if radial and model.info.get("radial") is None:
         model = replace(model, info=dict(model.info, radial=np.zeros(model.n_images)))
-    t = model.tracks
-    seen = model.registered[t.image]
-    t = Tracks(t.track[seen], t.image[seen], t.keypoint[seen], t.xy[seen], t.n_tracks)
+    t = model.tracks.observations(model.registered[model.tracks.image])
     cap = joint_views_per_track(t.lengths, max_coupling)
     joint = cap is None  # every view in one solve
     rec = to_pycolmap(model if joint else replace(model, tracks=t.thinned(cap)), shared_camera=shared_focal)

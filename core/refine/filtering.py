@@ -131,9 +131,7 @@ def clean(model: Model, max_error_px: float = 4.0, min_angle_deg: float = 0.5, r
             Xh = np.c_[X, np.ones(len(X))]
             k = np.flatnonzero(ok)
             ok[k] &= depths(m.P, Xh, m.tracks.image[k], m.tracks.track[k]) > 0
-        t = m.tracks
-        keep_obs = ok
-        t2 = type(t)(t.track[keep_obs], t.image[keep_obs], t.keypoint[keep_obs], t.xy[keep_obs], t.n_tracks)
+        t2 = m.tracks.observations(ok)
         long_enough = t2.lengths >= 2
         colors = m.colors
         t2 = t2.select(long_enough)
