@@ -12,6 +12,17 @@ half the inlier threshold) polishes the model: with 10 % wrong matches in
 forward motion, the few wrong matches that fall near their epipolar lines
 pulled MAGSAC++'s translation off by 1.8 degrees (median over pairs); the
 refinement brings it to 0.55 degrees (oracle: 0.17 degrees).
+
+The refinement sees every match near MAGSAC++'s model (within REFINE_GATE
+inlier thresholds), not only MAGSAC++'s inliers: a set cut at about two
+noise deviations from a model that is off keeps the matches that agree with
+it, and pulls the refinement back towards it. On 60 pairs of a synthetic
+300-frame KITTI window (0.5 px noise) the rotations refined on MAGSAC++'s
+inliers were 0.039 degrees off (median), 0.014 after a second refinement
+on the new inliers and 0.010 after a third; one refinement on the gated
+matches ends at 0.009. On 455 pairs of real KITTI 06 (frames 0-50, against
+its poses) the same change took them from 0.031 to 0.028 degrees, the
+same for gates of 2 to 10 thresholds or none.
 """
 
 from __future__ import annotations
@@ -21,6 +32,11 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from ..geometry import rotation_about, skew
+
+# Matches refined on, in inlier thresholds from the robust model: wide against the noise (the threshold
+# is 2-3 of its deviations) and the model's own error, so that the start does not choose its support;
+# the Cauchy loss weighs what is left far out at under 1/60.
+REFINE_GATE = 4.0
 
 
 def _normalise(x: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -124,7 +140,8 @@ def _estimate(xi, xj, Ki, Kj, threshold_px, confidence, seed, max_iters, refine)
         E = E / np.linalg.norm(E)
         m = mask.ravel().astype(bool)
         if refine:
-            E = refine_essential(E, ni[m], nj[m], 0.5 * threshold_px / f)
+            near = np.abs(sampson(E, ni, nj)) * f < REFINE_GATE * threshold_px
+            E = refine_essential(E, ni[near], nj[near], 0.5 * threshold_px / f)
             m = np.abs(sampson(E, ni, nj)) * f < threshold_px
         F = np.linalg.inv(Ki).T @ E @ np.linalg.inv(Kj)
         return F / np.linalg.norm(F), E, m
@@ -134,6 +151,7 @@ def _estimate(xi, xj, Ki, Kj, threshold_px, confidence, seed, max_iters, refine)
     F = F / np.linalg.norm(F)
     m = mask.ravel().astype(bool)
     if refine:
-        F = refine_fundamental(F, xi[m], xj[m], 0.5 * threshold_px)
+        near = np.abs(sampson(F, xi, xj)) < REFINE_GATE * threshold_px
+        F = refine_fundamental(F, xi[near], xj[near], 0.5 * threshold_px)
         m = np.abs(sampson(F, xi, xj)) < threshold_px
     return F, None, m

@@ -63,9 +63,10 @@ def test_many_wrong_observations_can_defeat_it_which_the_solver_checks():
 
 def test_r4_on_a_long_straight_trajectory_gets_its_centres_from_the_tracks():
     """45 cameras on KITTI's straightest stretch, 0.5 px noise, 10 % outlier matches. R4's stitched
-    centres were 3 m off (its cover is one chain of consecutive triplets, each with its own scale
-    error); rotations averaged over every pair and centres re-solved from the tracks, starting from
-    the BATA rounds, bring them to 5 mm before bundle adjustment."""
+    centres are 0.3 m off (its cover is one chain of consecutive triplets, each with its own scale
+    error; 3 m before the two-view refinement saw every match near its model); rotations averaged
+    over every pair and centres re-solved from the tracks, starting from the BATA rounds, bring them
+    to 4 mm before bundle adjustment."""
     from dataclasses import replace
     from pathlib import Path
 
@@ -87,8 +88,8 @@ def test_r4_on_a_long_straight_trajectory_gets_its_centres_from_the_tracks():
         errors[refine] = pose_errors(m.R, m.C, m.registered, s.R, s.C).mean_position
         # with the re-solve, its centres (from the stitched ones or from BATA rounds) replace the stitched ones
         assert (m.info["cameras_from"] == "stitched") == (refine == "none")
-    assert errors["none"] > 1.0  # measured: 3.0 m
-    assert errors["tracks"] < 0.02  # measured: 0.005 m
+    assert errors["none"] > 10 * errors["tracks"]  # measured: 0.31 against 0.004 m
+    assert errors["tracks"] < 0.02
 
 
 def test_the_angle_minimum_has_no_drift_of_scale_on_forward_motion():
