@@ -205,10 +205,13 @@ def decompose(Pm: np.ndarray):
     K[:, 2, 2] = 1.0
     A = np.linalg.solve(K, M)
     d = np.cbrt(np.linalg.det(A))
-    R = A / d[:, None, None]
-    R = project_to_so3(R)  # removes rounding only: A / d is orthogonal already
-    C = -np.linalg.solve(M, Pm[:, :, 3:])[:, :, 0]
-    return K, R, C, ok
+    # a plane at infinity through a camera's centre leaves no finite K (a start the caller drops)
+    finite = np.all(np.isfinite(A), axis=(1, 2)) & (np.abs(d) > 0)
+    R = np.full_like(A, np.nan)
+    R[finite] = project_to_so3(A[finite] / d[finite, None, None])  # removes rounding only: A / d is orthogonal
+    C = np.full((len(Pm), 3), np.nan)
+    C[finite] = -np.linalg.solve(M[finite], Pm[finite, :, 3:])[:, :, 0]
+    return K, R, C, ok & finite
 
 
 def _null4(P: np.ndarray) -> np.ndarray:
@@ -567,6 +570,8 @@ def metric_upgrade(P: np.ndarray, sizes: np.ndarray, X: np.ndarray | None = None
             frac = 1.0
             if obs is not None:
                 _, _, R, C, Xm, frac, _ = _upgrade_from(frame, P, p, f, reg_idx, Xh, obs)
+                if not np.all(np.isfinite(R)):
+                    continue
             candidates.append((cost, frac, p, f))
     if not candidates:
         raise ReconstructionError("self-calibration failed: no start converged")

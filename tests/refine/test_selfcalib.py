@@ -187,6 +187,20 @@ def test_intrinsics_and_decomposition_are_exact():
                                rtol=1e-10)
 
 
+def test_a_camera_without_a_finite_centre_is_flagged_not_raised():
+    """A plane at infinity through a camera's centre (a bad upgrade start) makes its left 3x3 singular:
+    that camera is not ok, the others decompose as before (this raised in the SVD)."""
+    rng = np.random.default_rng(3)
+    K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
+    R = project_to_so3(rng.normal(size=(3, 3, 3)))
+    P = projection_from_pose(np.repeat(K[None], 3, 0), R, rng.normal(size=(3, 3)))
+    P[1, :, :3] = np.outer(P[1, :, 0], [1.0, 2.0, 0.5])  # rank one: no finite centre
+    K2, R2, C2, ok = decompose(P)
+    assert ok.tolist() == [True, False, True]
+    assert np.isnan(R2[1]).all() and np.isnan(C2[1]).all()
+    np.testing.assert_allclose(K2[[0, 2]], np.repeat(K[None], 2, 0), rtol=1e-10, atol=1e-9)
+
+
 def test_euclidean_jacobian_matches_finite_differences():
     from test_projective_ba import _dense_jacobian, _numeric_jacobian
 
