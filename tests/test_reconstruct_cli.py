@@ -212,7 +212,13 @@ def test_kitti_uncalibrated_self_calibrates(tmp_path, frames, focal_tol):
     (every fifth frame: 735.0 px with the tracks of inconsistent components
     rejected whole, 755.7 px, 6.9 % off, with their triangle-closing matches
     kept; frames 0-9: 676.2 px, 4.4 % off). The bounds are about two of those
-    deviations.
+    deviations. Since the two-view refinement sees every match near RANSAC's
+    model, every fifth frame gives 708.5 px, and 730.7 px under
+    OPENBLAS_CORETYPE=Prescott: the gpsfm ADMM stops at its iteration cap
+    there, so its tensors differ at 1e-6 between the kernels. Its algebraic
+    upgrade then gave 0.3 or 59 px, and only the first went on to the focal
+    search (the second failed the run) until an algebraic focal length out of
+    range was sent to the search too.
     """
     folder = kitti_frames(tmp_path, frames)
     out = tmp_path / "unc"

@@ -87,7 +87,8 @@ class SelfCalibOptions:
         its prior), which is the reprojection-error estimate of f. "auto"
         starts it from the algebraic upgrade, or from a grid search over f
         when the motion is near-critical; "always" always runs the grid;
-        "never" returns the algebraic upgrade.
+        "never" returns the algebraic upgrade. An algebraic focal length
+        outside focal_range also sends "auto" to the grid.
     critical_rotation_deg: below this largest rotation between the reference
         camera and any other, the motion counts as near-critical.
     focal_range, focal_grid: the focal search grid (log-spaced), in units of
@@ -596,9 +597,14 @@ def metric_upgrade(P: np.ndarray, sizes: np.ndarray, X: np.ndarray | None = None
         raise ValueError(f"focal_search must be auto, always or never, not {search!r}")
     near_critical = max_rot < options.critical_rotation_deg
     info["near_critical"] = near_critical
+    # an algebraic focal length outside the searched range is no estimate, and the rotations of its
+    # upgrade say nothing of the motion: the grid decides (KITTI every fifth frame, uncalibrated, gave
+    # 0.3 px under one BLAS kernel and 59 px under another, and only the first went on to the grid)
+    in_range = bool(options.focal_range[0] <= f <= options.focal_range[1])
+    info["algebraic_focal_in_range"] = in_range
     if search != "never" and tracks is not None and Xh is not None:
         if shared:
-            grid = search == "always" or near_critical
+            grid = search == "always" or near_critical or not in_range
             res = _focal_search(frame, P, reg_idx, sizes, Xh, tracks, reg, p, f, options, progress, cancel, grid)
             if res is not None:
                 H, K, R, C, Xm, f_best, info_s = res

@@ -105,6 +105,23 @@ def test_reflections_are_resolved_by_cheirality():
         assert np.max(np.abs(up.focal / 800.0 - 1)) < 1e-7
 
 
+def test_an_algebraic_focal_outside_the_range_goes_to_the_grid(monkeypatch):
+    """General motion, so not near-critical; the algebraic focal length forced to 14 times the truth (as KITTI
+    every fifth frame gave 0.3 and 59 px) is no start: the grid search finds the focal length."""
+    import core.refine.selfcalib as sc
+
+    rng = np.random.default_rng(1)
+    scene = make_scene(SceneOptions(layout="random", n_cameras=8, n_points=200, seed=1))
+    tracks, kept = tracks_from_scene(scene, 0.0, rng)
+    P, X = _projective(scene, kept, random_projective(rng))
+    solve = sc._solve_pf
+    monkeypatch.setattr(sc, "_solve_pf", lambda *a: (lambda p, f, cost: (p, 14.0 * f, cost))(*solve(*a)))
+    up = metric_upgrade(P, scene.sizes, X, tracks)
+    assert not up.info["algebraic_focal_in_range"] and not up.info["near_critical"]
+    assert "focal_profile" in up.info
+    assert np.max(np.abs(up.focal / 800.0 - 1)) < 1e-6
+
+
 @pytest.mark.parametrize("layout,seed", [("ring", 3), ("random", 4), ("random", 5)])
 def test_noisy_focal_within_one_percent(layout, seed):
     """1 px noise, through the projective bundle adjustment, as in the pipeline."""
