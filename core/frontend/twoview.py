@@ -19,10 +19,11 @@ noise deviations from a model that is off keeps the matches that agree with
 it, and pulls the refinement back towards it. On 60 pairs of a synthetic
 300-frame KITTI window (0.5 px noise) the rotations refined on MAGSAC++'s
 inliers were 0.039 degrees off (median), 0.014 after a second refinement
-on the new inliers and 0.010 after a third; one refinement on the gated
-matches ends at 0.009. On 455 pairs of real KITTI 06 (frames 0-50, against
-its poses) the same change took them from 0.031 to 0.028 degrees, the
-same for gates of 2 to 10 thresholds or none.
+on the new inliers and 0.010 after a third; one refinement on every
+putative match ends at 0.009. With the gate, on 300 pairs of the window,
+0.012 against 0.039. On 455 pairs of real KITTI 06 (frames 0-50, against
+its poses) it took them from 0.031 to 0.028 degrees, the same for gates of
+2 to 10 thresholds or none.
 """
 
 from __future__ import annotations

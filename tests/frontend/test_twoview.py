@@ -45,7 +45,7 @@ def _rotation_error(E, xi, xj, K, R_ij):
 
 
 def test_the_refined_rotation_is_near_that_refined_from_the_truth():
-    """MAGSAC++'s inliers, cut near its own model, pulled the refinement back to it (4-6 times the oracle's error)."""
+    """MAGSAC++'s inliers, cut near its own model, pulled the refinement back to it (6 times the oracle's error)."""
     ours, oracle = [], []
     for seed in range(8):
         xi, xj, K, R_ij, t_ij, right = _forward_pair(np.random.default_rng(seed))
