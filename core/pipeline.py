@@ -44,8 +44,8 @@ from .nview import PairBlocks
 from .progress import Progress, StageEvent, for_stage
 from .recovery.triangulate import to_euclidean, triangulate
 from .refine.euclidean import bundle_adjust, shares_intrinsics
-from .refine.filtering import (MIN_MODEL_CAMERAS, abnormal_cameras, all_observation_errors, clean, drop_weak_cameras,
-                               min_observations, unregister)
+from .refine.filtering import (MAX_PAIR_DISAGREEMENT_DEG, MIN_MODEL_CAMERAS, abnormal_cameras, all_observation_errors,
+                               cameras_against_pairs, clean, drop_weak_cameras, min_observations, unregister)
 from .refine.projective import ProjectiveBAOptions, projective_bundle_adjust
 from .refine.resection import register_remaining
 from .refine.selfcalib import metric_upgrade
@@ -483,6 +483,19 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
             m = unregister(m, abnormal)
             if m.n_registered < MIN_MODEL_CAMERAS:
                 continue
+        astray = np.zeros(m.n_images, bool) if inputs is None else \
+            cameras_against_pairs(m, inputs.graph, options.solver.cover.min_inliers)
+        if astray.any():
+            notes.append(f"{name}: {int(astray.sum())} camera(s) disagree with their own image pairs' rotations by "
+                         f"more than {MAX_PAIR_DISAGREEMENT_DEG:g} degrees and are not registered: "
+                         + ", ".join(m.names[i] for i in np.flatnonzero(astray)))
+            log.warning("%s", notes[-1])
+            m = unregister(m, astray)
+            if m.n_registered < MIN_MODEL_CAMERAS:
+                continue
+            if options.bundle_adjustment:  # the cameras left, without the pull of those that were astray
+                m = clean(bundle_adjust(m, refine_focal=refine_focal, radial=radial, cancel=cancel), max_error_px=4.0,
+                          retriangulate=False)
         need = min_observations(focal_per_camera=refine_focal and not shares_intrinsics(m))
         kept = drop_weak_cameras(m, need)
         _span(progress, at(1.0), at(1.0), f"{name}: done")

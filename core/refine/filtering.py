@@ -15,10 +15,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..geometry import through_lens
+from ..geometry import normalised_points, rotation_angle_deg, through_lens, unit_frobenius
 from ..model import Model
+from ..poses import relative_poses
 from ..recovery.triangulate import depths, in_chunks, to_euclidean, triangulate
 from ..tracks import Tracks
+from ..viewgraph import ViewGraph, pair_correspondences
 
 
 def observation_errors(model: Model, X: np.ndarray) -> np.ndarray:
@@ -205,6 +207,53 @@ def abnormal_cameras(model: Model) -> np.ndarray:
     if radial is not None:
         bad |= ~(np.abs(np.asarray(radial, float)) <= MAX_RADIAL)
     return model.registered & bad
+
+
+# A camera against its own verified pairs: each pair's relative rotation from its two-view geometry (F read
+# through the model's K) beside the model's. A camera in the right place agrees to the pairs' accuracy plus
+# what an error in K turns into: medians of 0.7 to 3.5 degrees on the self-calibrated temple ring (its focal
+# length 13 % off), up to 5.1 on the House track file. A camera that the model put in another solution is
+# tens of degrees off however well its few points reproject: 32 and 97 degrees on the ring, in a model at
+# 0.17 px. The bound sits three times above the first and twice below the second.
+MAX_PAIR_DISAGREEMENT_DEG = 15.0
+
+
+def cameras_against_pairs(model: Model, graph: ViewGraph, min_inliers: int,
+                          max_deg: float = MAX_PAIR_DISAGREEMENT_DEG) -> np.ndarray:
+    """(n,) the registered cameras whose rotation disagrees with their verified pairs' own by more than max_deg.
+
+    Only pairs with `min_inliers` verified matches count (the cover's rule for a pair whose tensor can be
+    trusted: on the House track file, pairs of 7 to 11 matches were 26 to 79 degrees off a model within
+    0.36 px). A camera's disagreement is the median over its pairs with another registered camera, so one
+    wrong neighbour (or one wrong pair) does not condemn it.
+    """
+    reg = model.registered
+    none = np.zeros(model.n_images, bool)
+    if not model.metric or model.R is None or model.K is None or graph.n_images != model.n_images:
+        return none
+    pid = np.flatnonzero(reg[graph.pairs[:, 0]] & reg[graph.pairs[:, 1]] & (graph.n_inliers >= min_inliers))
+    if not len(pid):
+        return none
+    owner, xi, xj = pair_correspondences(graph, pid, 200, 0)
+    i, j = graph.pairs[pid, 0], graph.pairs[pid, 1]
+    K = model.K
+    E = np.einsum("pba,pbc,pcd->pad", K[i], np.asarray(graph.F)[pid], K[j])
+    N = np.repeat(np.eye(3)[None], model.n_images, 0)
+    N[reg] = np.linalg.inv(K[reg])
+    R_pair, _, _ = relative_poses(unit_frobenius(E), owner, normalised_points(N, i[owner], xi),
+                                  normalised_points(N, j[owner], xj))
+    R_model = model.R[i] @ np.swapaxes(model.R[j], 1, 2)
+    off = rotation_angle_deg(np.swapaxes(R_model, 1, 2) @ R_pair)
+    cam, off = np.r_[i, j], np.r_[off, off]
+    order = np.lexsort((off, cam))
+    cam, off = cam[order], off[order]
+    count = np.bincount(cam, minlength=model.n_images)
+    start = np.r_[0, np.cumsum(count)[:-1]]
+    has = count > 0
+    lo, hi = start[has] + (count[has] - 1) // 2, start[has] + count[has] // 2
+    median = np.zeros(model.n_images)
+    median[has] = 0.5 * (off[lo] + off[hi])
+    return reg & has & (median > max_deg)
 
 
 def _keep_points(m: Model, good: np.ndarray) -> Model:

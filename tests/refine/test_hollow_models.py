@@ -67,3 +67,20 @@ def test_a_collapsed_focal_length_is_no_reconstruction():
     assert list(np.flatnonzero(abnormal_cameras(lens))) == [2]
     with pytest.raises(ReconstructionError, match="nothing was reconstructed"):
         pipeline.refine([bad], PipelineOptions(bundle_adjustment=False))
+
+
+def test_a_camera_that_its_own_pairs_contradict_is_not_registered():
+    """A camera turned 40 degrees in a model (the temple ring had one 60 and one 21 degrees off in a model at
+    0.17 px): its verified pairs' own rotations disagree, and it alone is flagged; the true cameras agree."""
+    from core.geometry import rotation_about
+    from core.refine.filtering import cameras_against_pairs
+    from core.synthetic import MeasureOptions, measure
+
+    m = _model(1500)
+    scene = make_scene(SceneOptions(layout="kitti", n_cameras=8, n_points=1500, seed=0))
+    graph = measure(scene, MeasureOptions(noise_px=0.0, outlier_fraction=0.0, calibrated=True, seed=0))
+    assert not cameras_against_pairs(m, graph, 15).any()
+    R = m.R.copy()
+    R[3] = rotation_about(np.array([0.0, 1.0, 0.0]), np.radians(40.0)) @ R[3]
+    turned = replace(m, R=R, P=projection_from_pose(m.K, R, m.C))
+    assert np.flatnonzero(cameras_against_pairs(turned, graph, 15)).tolist() == [3]
