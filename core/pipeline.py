@@ -458,21 +458,24 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
             continue
         def resect(m: Model, name: str = name) -> Model:
             return _resect(m, inputs, options, name) if inputs is not None and options.resection else m
+        # a calibrated input's focal length refined: its lens's radial term with it (a self-calibrated
+        # model keeps the pinhole of its upgrade)
+        radial = refine_focal and prior is not None
+
+        def adjust(m: Model, refine_focal: bool = refine_focal, radial: bool = radial) -> Model:
+            """One BA round, then the observations off by more than 4 px dropped."""
+            return clean(bundle_adjust(m, refine_focal=refine_focal, radial=radial, cancel=cancel), max_error_px=4.0,
+                         retriangulate=False)
         if not options.bundle_adjustment:
             m = resect(m)
         else:
             # two rounds, as COLMAP does: BA, drop observations off by more than 4 px, BA again; the
             # second starts near the optimum and ends sooner (0.011 against 0.008 min on the sample)
             mid = upgraded + 0.6 * (1 - upgraded)
-            # a calibrated input's focal length refined: its lens's radial term with it (a self-calibrated
-            # model keeps the pinhole of its upgrade)
-            radial = refine_focal and prior is not None
             _span(progress, at(upgraded), at(mid), f"{name}: bundle adjustment, round 1 of 2")
-            m = resect(clean(bundle_adjust(m, refine_focal=refine_focal, radial=radial, cancel=cancel), max_error_px=4.0,
-                             retriangulate=False))
+            m = resect(adjust(m))
             _span(progress, at(mid), at(1.0), f"{name}: bundle adjustment, round 2 of 2")
-            m = bundle_adjust(m, refine_focal=refine_focal, radial=radial, cancel=cancel)
-            m = clean(m, max_error_px=4.0, retriangulate=False)
+            m = adjust(m)
         abnormal = abnormal_cameras(m)
         if abnormal.any():
             f = np.median(0.5 * (m.K[abnormal, 0, 0] + m.K[abnormal, 1, 1]))
@@ -494,8 +497,7 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
             if m.n_registered < MIN_MODEL_CAMERAS:
                 continue
             if options.bundle_adjustment:  # the cameras left, without the pull of those that were astray
-                m = clean(bundle_adjust(m, refine_focal=refine_focal, radial=radial, cancel=cancel), max_error_px=4.0,
-                          retriangulate=False)
+                m = adjust(m)
         need = min_observations(focal_per_camera=refine_focal and not shares_intrinsics(m))
         kept = drop_weak_cameras(m, need)
         _span(progress, at(1.0), at(1.0), f"{name}: done")

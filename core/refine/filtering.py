@@ -18,6 +18,7 @@ import numpy as np
 from ..geometry import normalised_points, rotation_angle_deg, through_lens, unit_frobenius
 from ..model import Model
 from ..poses import relative_poses
+from ..recovery.stitch import group_median
 from ..recovery.triangulate import depths, in_chunks, to_euclidean, triangulate
 from ..tracks import Tracks
 from ..viewgraph import ViewGraph, pair_correspondences
@@ -244,16 +245,11 @@ def cameras_against_pairs(model: Model, graph: ViewGraph, min_inliers: int,
                                   normalised_points(N, j[owner], xj))
     R_model = model.R[i] @ np.swapaxes(model.R[j], 1, 2)
     off = rotation_angle_deg(np.swapaxes(R_model, 1, 2) @ R_pair)
-    cam, off = np.r_[i, j], np.r_[off, off]
-    order = np.lexsort((off, cam))
-    cam, off = cam[order], off[order]
-    count = np.bincount(cam, minlength=model.n_images)
-    start = np.r_[0, np.cumsum(count)[:-1]]
-    has = count > 0
-    lo, hi = start[has] + (count[has] - 1) // 2, start[has] + count[has] // 2
-    median = np.zeros(model.n_images)
-    median[has] = 0.5 * (off[lo] + off[hi])
-    return reg & has & (median > max_deg)
+    cam = np.r_[i, j]
+    seen = np.unique(cam)
+    median = np.zeros(model.n_images)  # a camera without such pairs is not judged
+    median[seen] = group_median(cam, np.r_[off, off][:, None], seen)[:, 0]
+    return reg & (median > max_deg)
 
 
 def _keep_points(m: Model, good: np.ndarray) -> Model:
