@@ -55,25 +55,52 @@ class Tracks:
         return t.select(t.lengths >= min_length)
 
     def thinned(self, max_views: int) -> "Tracks":
-        """At most `max_views` observations per track, spread evenly along it (first and last kept).
-
-        For solvers whose cost grows with the square of a track's length (a Schur complement couples
-        every pair of cameras that see a point): the ends of a long track still tie its whole span.
-        """
-        order = np.argsort(self.track, kind="stable")
-        L = self.lengths
-        start = np.r_[0, np.cumsum(L)[:-1]]
-        r = np.empty(len(order), np.int64)
-        r[order] = np.arange(len(order)) - start[self.track[order]]
-        n, m = L[self.track].astype(np.int64) - 1, max(int(max_views), 2) - 1
-        k = (r * m + n // 2) // np.maximum(n, 1)  # the nearest of m + 1 evenly spaced ranks, then back
-        return self.observations((n <= m) | ((k * n + m // 2) // m == r))
+        """At most `max_views` observations per track, spread evenly along it (see `spread_views`)."""
+        return self.observations(spread_views(self.track, max_views))
 
     def visibility(self, n_images: int) -> np.ndarray:
         """Dense (n_images, n_tracks) observation index, -1 where not seen."""
         v = -np.ones((n_images, self.n_tracks), dtype=int)
         v[self.image, self.track] = np.arange(len(self.track))
         return v
+
+
+def spread_views(track: np.ndarray, max_views: int) -> np.ndarray:
+    """Mask of at most `max_views` observations of each track: its first and last in the given order, and
+    the rest evenly spaced between them.
+
+    For solvers whose cost grows with the square of a track's length (a Schur complement couples
+    every pair of cameras that see a point): the ends of a long track still tie its whole span. The
+    spacing starts at a phase that differs from track to track, so that where many tracks see the same
+    images, different tracks keep different ones and no image loses all its views.
+    """
+    track = np.asarray(track)
+    if not len(track):
+        return np.zeros(0, bool)
+    order = np.argsort(track, kind="stable")
+    L = np.bincount(track)
+    start = np.r_[0, np.cumsum(L)[:-1]]
+    r = np.empty(len(order), np.int64)
+    r[order] = np.arange(len(order)) - start[track[order]]
+    n = L[track].astype(np.int64) - 1  # the last rank
+    a, b = max(int(max_views), 2) - 2, np.maximum(n - 1, 1)  # keep a of the b inner ranks 1 .. n - 1
+    phase = (track.astype(np.int64) * 40503) % b  # a fixed, well-spread phase per track (Fibonacci hashing)
+    inner = (r * a + phase) // b > ((r - 1) * a + phase) // b  # a steps of a Bresenham line over b ranks
+    return (n <= a + 1) | (r == 0) | (r == n) | inner
+
+
+def largest_view_cap(lengths: np.ndarray, within) -> int | None:
+    """The largest cap K on views per track for which `within(min(lengths, K))` holds (at least 2);
+    None when the tracks as they are already pass. `within` must hold less as K grows."""
+    k = np.asarray(lengths, np.int64)
+    k = k[k >= 2]
+    if not len(k) or within(k):
+        return None
+    lo, hi = 2, int(k.max())  # within(lo) is taken as holding; within(hi) does not
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if within(np.minimum(k, mid)) else (lo, mid)
+    return lo
 
 
 def build_tracks(graph: ViewGraph, min_length: int = 2) -> Tracks:

@@ -22,6 +22,7 @@ import numpy as np
 from ..errors import Cancelled, ReconstructionError
 from ..io.colmap_model import from_pycolmap, to_pycolmap
 from ..model import Model
+from ..tracks import largest_view_cap
 
 LOSSES = ("cauchy", "huber", "soft_l1", "trivial")
 
@@ -61,19 +62,7 @@ MAX_COUPLING = 50
 def joint_views_per_track(lengths: np.ndarray, max_coupling: float = MAX_COUPLING) -> int | None:
     """The largest views-per-track cap that keeps the joint solve's coupling within `max_coupling`; None when
     the tracks already do."""
-    k = np.asarray(lengths, float)
-    k = k[k >= 2]
-
-    def coupling(cap: float) -> float:
-        c = np.minimum(k, cap)
-        return float((c ** 2).sum() / max(c.sum(), 1.0))
-    if not len(k) or coupling(k.max()) <= max_coupling:
-        return None
-    lo, hi = 2, int(k.max())  # coupling(lo) <= max_coupling < coupling(hi), and coupling grows with the cap
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        lo, hi = (mid, hi) if coupling(mid) <= max_coupling else (lo, mid)
-    return lo
+    return largest_view_cap(lengths, lambda c: float((c ** 2).sum() / max(c.sum(), 1)) <= max_coupling)
 
 
 def _run_cancellable(solve, token, cancel) -> None:

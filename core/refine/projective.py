@@ -32,10 +32,11 @@ Why it is built this way:
   Its blocks come from one BLAS product per pair of cameras that share
   points, which measured 3x faster than a block-sparse (BSR) product and 13x
   faster than stacked per-observation-pair products on a Sphinx-sized
-  problem. Listing the pairs of observations costs memory with the square
-  of the tracks' lengths, so past MAX_OBSERVATION_PAIRS the system comes from
-  sparse products over runs of points instead. Everything per observation or
-  per point is batched numpy; the
+  problem. Listing the pairs of observations costs memory and time with the
+  square of the tracks' lengths, so past MAX_OBSERVATION_PAIRS the joint
+  solve sees fewer views of each long track and the points are then refined
+  alone on all of them. Everything per observation or per point is batched
+  numpy; the
   only Python loops run over cameras, camera pairs and iterations.
 - Measured alternatives (tests/refine/bench_projective.py, 20 cameras, 5000
   points): this solver 0.9 s to 1.05 px; scipy.optimize.least_squares (trf,
@@ -57,10 +58,10 @@ from typing import Callable
 
 import numpy as np
 import scipy.linalg
-from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse import bsr_matrix, csr_matrix
 
 from ..errors import Cancelled, InputError
-from ..tracks import Tracks
+from ..tracks import Tracks, largest_view_cap, spread_views
 
 _log = logging.getLogger(__name__)
 
@@ -212,43 +213,47 @@ def _huber_weights(e: np.ndarray, huber: float) -> np.ndarray:
     return np.where(n <= huber, 1.0, huber / np.maximum(n, 1e-300))
 
 
-# Beyond this many pairs of observations of one point, the reduced camera system comes from sparse
-# products over runs of points instead of a product per camera pair over listed pairs: the list takes about 80 bytes a pair
-# (1.3 GiB here), and an uncalibrated 1000-camera KITTI trajectory had 227 million. Below it the listed
-# pairs are the faster way: Golden Statue's refine stage took 30.5 s with them and 34.0 s with the product.
+# The reduced camera system couples every two views of a point: its blocks come from the list of those pairs of
+# observations, which costs memory (about 80 bytes a pair while it is built, 1.3 GiB here) and time with the
+# square of the tracks' lengths (an uncalibrated 1000-camera KITTI trajectory, tracks of 38 views, had 227
+# million pairs). A joint solve keeps at most this many pairs: past it, each track keeps the views that fit,
+# spread along it (`joint_observations`), and the points are then refined alone on all their views. Golden
+# Statue (the largest of the paper's track files) has 2.0 million pairs, a 250-frame trajectory 7.0 million.
 MAX_OBSERVATION_PAIRS = 2 ** 24
-PRODUCT_CHUNK = 2 ** 18  # observations per sparse product there: 8.7 million entries of Zs at a time
+
+
+def joint_observations(cam: np.ndarray, pt: np.ndarray) -> np.ndarray | None:
+    """Mask of the observations (of camera cam[k] and point pt[k]) that a joint solve keeps within
+    MAX_OBSERVATION_PAIRS, spread along each track in camera order; None when it keeps them all."""
+    cap = largest_view_cap(np.bincount(pt), lambda c: int((c * (c - 1) // 2).sum()) <= MAX_OBSERVATION_PAIRS)
+    if cap is None:
+        return None
+    order = np.argsort(cam, kind="stable")
+    keep = np.empty(len(pt), bool)
+    keep[order] = spread_views(pt[order], cap)
+    return keep
 
 
 class _Structure:
     """Index structure of a bundle problem whose observations are sorted by camera:
-    camera slices, sums per point, and (up to MAX_OBSERVATION_PAIRS) the observation
-    pairs that share a point, grouped by camera pair."""
+    camera slices, sums per point, and the observation pairs that share a point,
+    grouped by camera pair."""
 
     def __init__(self, cam: np.ndarray, pt: np.ndarray, n_cams: int, n_points: int):
         m = len(cam)
         self.cam, self.pt, self.n_cams, self.n_points = cam, pt, n_cams, n_points
         self.cam_start = np.searchsorted(cam, np.arange(n_cams + 1)).tolist()
         self.by_pt = csr_matrix((np.ones(m), (pt, np.arange(m))), shape=(n_points, m))
-        self.pairs = None  # (camera i, camera j, start, end) into pair_a / pair_b, when they are listed
-        self.point_runs = None  # else: the observations of runs of whole points, about PRODUCT_CHUNK each
         # observation pairs (a, b) of one point with cam[a] < cam[b]
         order = np.lexsort((cam, pt))
         p_sorted = pt[order]
         counts = np.bincount(p_sorted, minlength=n_points)
-        if int(np.sum(counts * (counts - 1) // 2)) > MAX_OBSERVATION_PAIRS:
-            cut = np.searchsorted(p_sorted, p_sorted[::PRODUCT_CHUNK][1:], side="left")  # never inside a point
-            self.point_runs = np.split(order, np.unique(cut))
-            return
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        L = counts[p_sorted]  # track length of each (sorted) observation
-        rank = np.arange(m) - starts[p_sorted]
-        n_after = L - rank - 1  # partners later in the same track
-        total = int(n_after.sum())
+        n_after = counts[p_sorted] - (np.arange(m) - starts[p_sorted]) - 1  # partners later in the same track
         a_pos = np.repeat(np.arange(m), n_after)
-        offs = np.arange(total) - np.repeat(np.cumsum(n_after) - n_after, n_after)
-        b_pos = a_pos + 1 + offs
+        b_pos = a_pos + 1 + (np.arange(len(a_pos)) - np.repeat(np.cumsum(n_after) - n_after, n_after))
         a, b = order[a_pos], order[b_pos]
+        del a_pos, b_pos
         # within a point the observations are sorted by camera, so cam[a] < cam[b]
         key = cam[a].astype(np.int64) * n_cams + cam[b]
         srt = np.argsort(key, kind="stable")
@@ -473,28 +478,10 @@ DENSE_LIMIT = 6000  # reduced systems larger than this are solved sparse (about 
 
 
 def _reduced_camera_system(st: _Structure, Zt: np.ndarray, diag: np.ndarray, dense: bool):
-    """S = blockdiag(diag) - sum over points of Z_k Z_l^T for the pairs (k, l) of its observations.
-
-    With the pairs listed (st.pairs), one BLAS product per pair of cameras
-    that share points gives each off-diagonal block. Without (too many
-    pairs), sparse products Zs^T Zs, Zs holding each Z_k^T at (its point,
-    its camera), summed over runs of points: the same work, but memory only
-    for the camera pairs that share points and one run's Zs.
-    """
+    """S = blockdiag(diag) - sum over points of Z_k Z_l^T for the pairs (k, l) of its observations:
+    one BLAS product per pair of cameras that share points gives each off-diagonal block."""
     m, pp, pc = Zt.shape
     n = len(diag)
-    at = np.arange(n)[:, None] * pc + np.arange(pc)  # (n, pc) the rows of each camera
-    diag_rows, diag_cols = np.repeat(at, pc, axis=1).ravel(), np.tile(at, (1, pc)).ravel()
-    if st.pairs is None:
-        S = csr_matrix((diag.ravel(), (diag_rows, diag_cols)), shape=(n * pc, n * pc))
-        for k in st.point_runs:  # each run's product is a small temporary
-            rows = st.pt[k, None, None] * pp + np.arange(pp)[None, :, None]
-            cols = st.cam[k, None, None] * pc + np.arange(pc)[None, None, :]
-            Zs = csr_matrix((Zt[k].ravel(), (np.broadcast_to(rows, Zt[k].shape).ravel(),
-                                             np.broadcast_to(cols, Zt[k].shape).ravel())),
-                            shape=(st.n_points * pp, n * pc))
-            S = S - (Zs.T @ Zs).tocsr()
-        return S.toarray() if dense else S
     diag = diag - st.per_camera(Zt, Zt)
     Z2 = Zt.reshape(m, pp * pc)
     pa, pb = st.pair_a, st.pair_b
@@ -508,14 +495,13 @@ def _reduced_camera_system(st: _Structure, Zt: np.ndarray, diag: np.ndarray, den
             S[i * pc:(i + 1) * pc, j * pc:(j + 1) * pc] = -B
             S[j * pc:(j + 1) * pc, i * pc:(i + 1) * pc] = -B.T
         return S
-    r0 = np.arange(pc)
-    rows, cols, vals = [diag_rows], [diag_cols], [diag.ravel()]
-    for (i, j, _s, _t), B in zip(st.pairs, blocks):
-        rr, cc = np.repeat(i * pc + r0, pc), np.tile(j * pc + r0, pc)
-        rows += [rr, cc]
-        cols += [cc, rr]
-        vals += [-B.ravel(), -B.ravel()]
-    return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n * pc, n * pc))
+    # block-sparse rows: each camera's diagonal block, the blocks (i, j) and their transposes (j, i)
+    B = np.array(blocks).reshape(-1, pc, pc)
+    i, j = np.array([p[:2] for p in st.pairs], np.int64).reshape(-1, 2).T
+    rows, cols = np.r_[np.arange(n), i, j], np.r_[np.arange(n), j, i]
+    order = np.lexsort((cols, rows))
+    data = np.concatenate([diag, -B, -np.swapaxes(B, 1, 2)])[order]
+    return bsr_matrix((data, cols[order], np.searchsorted(rows[order], np.arange(n + 1))), shape=(n * pc, n * pc))
 
 
 def _solve_dense(S, b, coupling):
@@ -534,7 +520,7 @@ def _solve_dense(S, b, coupling):
 def _solve_sparse(S, b, coupling):
     """The reduced camera system as a sparse matrix (only camera pairs that share
     points have a block), factorised by SuperLU. For large scenes, where the
-    dense 11n x 11n system would not fit.
+    dense 11n x 11n system would not fit or take too long.
 
     The few global parameters (a shared focal length) couple every camera, so
     they are not put into the sparse matrix: they are eliminated last, by the
@@ -543,9 +529,10 @@ def _solve_sparse(S, b, coupling):
     """
     from scipy.sparse.linalg import splu
 
-    S = S.tocsc()
-    try:
-        lu = splu(S)
+    S = S.tocsr().T  # symmetric: its CSR arrays read as CSC, without a transpose
+    try:  # S is symmetric positive definite: a symmetric fill-reducing order, no pivoting (5x faster than
+        # SuperLU's default on a 1000-camera trajectory's system: 4.6 against 23.4 s)
+        lu = splu(S, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
     except RuntimeError:  # SuperLU: a singular reduced system
         return None
     if coupling is None:
@@ -880,14 +867,19 @@ def projective_bundle_adjust(P: np.ndarray, X: np.ndarray, tracks: Tracks,
             # problem L1-like, with bad local minima (measured: 7x more observations
             # stuck above 4 px); start wide and shrink towards huber_px
             rs = replace(settings, huber_start=np.inf)
-        (Pn, Xa), rep = _run_projective_lm(Pn, Xn[pts], cam, pt, xn, k_px, rs, prog, cancel,
+        joint = joint_observations(cam, pt)
+        j = slice(None) if joint is None else joint
+        (Pn, Xa), rep = _run_projective_lm(Pn, Xn[pts], cam[j], pt[j], xn[j], k_px[j], rs, prog, cancel,
                                            "projective bundle adjustment")
+        if joint is not None:  # the points on all their views, the cameras held
+            Xa = refine_points(Pn, Xa, cam, pt, xn, k_px, options.huber_px)
         Xn[pts] = Xa
         total_it += rep.iterations
         converged = rep.converged
         e = model.evaluate((Pn, Xa))
         err = np.linalg.norm(e, axis=1)
         rounds.append({"observations": int(len(o)), "points": int(len(pts)), "iterations": rep.iterations,
+                       "joint_observations": int(len(o) if joint is None else np.count_nonzero(joint)),
                        "reason": rep.reason, "mean_error_px": float(err.mean()),
                        "cost_initial": rep.cost_initial, "cost_final": rep.cost_final})
         outlier = np.zeros(n_obs, bool)

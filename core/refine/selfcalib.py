@@ -61,8 +61,8 @@ from scipy.optimize import least_squares
 from ..errors import Cancelled, InputError, ReconstructionError
 from ..geometry import project_to_so3, rotation_angle_deg, skew
 from ..tracks import Tracks
-from .projective import (LMSettings, _dlt, as_homogeneous, householder_to_last, refine_points, robust_cost,
-                         schur_levenberg_marquardt, tangent_jacobian, tangent_step)
+from .projective import (LMSettings, _dlt, as_homogeneous, householder_to_last, joint_observations, refine_points,
+                         robust_cost, schur_levenberg_marquardt, tangent_jacobian, tangent_step)
 
 
 @dataclass(frozen=True)
@@ -755,8 +755,10 @@ def _joint(frame, P, reg_idx, sizes, Xh, cam, pt, xy, pts, Rg, Cg, th, free, pri
     # the relative tolerance of the grid's adjustments and of Ceres's BA, which refines all of this again:
     # 1e-7 took 21 / 34 iterations on Golden Statue / Sphinx where 1e-6 took 13 / 18, to the same cost
     # within 1e-6 of itself
-    Rb, Cb, Xb, th, cost, rep = euclidean_adjust(sizes[reg_idx], th, Rg, Cg, X0, cam, pt, xy, (0,) + free, pri,
-                                                 o.huber_px, 2 * o.ba_iterations, tolerance=1e-6, prior_mean=mean)
+    j = joint_observations(cam, pt)  # long tracks: the points' later triangulation uses all their views
+    j = slice(None) if j is None else j
+    Rb, Cb, Xb, th, cost, rep = euclidean_adjust(sizes[reg_idx], th, Rg, Cg, X0, cam[j], pt[j], xy[j], (0,) + free,
+                                                 pri, o.huber_px, 2 * o.ba_iterations, tolerance=1e-6, prior_mean=mean)
     f = float(th[0])
     K = probe_all.K(th)
     # the adjustment moved the gauge a little: back to the canonical frame

@@ -75,8 +75,18 @@ def test_thinned_tracks_keep_their_ends_and_spread_the_rest_evenly():
     t = Tracks(track, image, image, np.zeros((len(image), 2)), 4).thinned(10)
     assert t.lengths.tolist() == [3, 10, 10, 10]
     long = t.image[t.track == 3]
-    assert long[0] == 0 and long[-1] == 70 and np.ptp(np.diff(long)) <= 1  # ends kept, even steps
+    assert long[0] == 0 and long[-1] == 70  # ends kept
+    assert np.ptp(np.diff(long[1:-1])) <= 1 and np.diff(long).max() <= 2 * 69 / 8  # even steps between them
     assert np.array_equal(t.image[t.track == 1], np.arange(10))  # short enough: untouched
+
+
+def test_tracks_that_see_the_same_images_keep_different_ones():
+    """Thinned, many tracks through the same images still leave every image about as many views."""
+    track, image = np.repeat(np.arange(600), 12), np.tile(np.arange(12), 600)
+    t = Tracks(track, image, image, np.zeros((len(image), 2)), 600).thinned(5)
+    per_image = np.bincount(t.image, minlength=12)
+    assert (t.lengths == 5).all() and per_image[0] == per_image[11] == 600
+    assert np.ptp(per_image[1:11]) <= 0.1 * per_image[1:11].mean()
 
 
 def _random_tracks(rng, n_images=6, n_tracks=400):

@@ -221,15 +221,10 @@ def test_projective_jacobian_matches_finite_differences():
 
 
 @pytest.mark.parametrize("sparse", [False, True])
-@pytest.mark.parametrize("pairs_listed", [True, False])
-def test_schur_step_equals_the_dense_damped_solve(sparse, pairs_listed, monkeypatch):
-    """Both reduced-system solvers, the sparse one (large scenes) with the shared parameters too, and the
-    system from listed pairs of observations or (long tracks) from one sparse product."""
+def test_schur_step_equals_the_dense_damped_solve(sparse, monkeypatch):
+    """Both reduced-system solvers, the sparse one (large scenes) with the shared parameters too."""
     if sparse:
         monkeypatch.setattr(pr, "DENSE_LIMIT", 0)
-    if not pairs_listed:
-        monkeypatch.setattr(pr, "MAX_OBSERVATION_PAIRS", 0)
-        monkeypatch.setattr(pr, "PRODUCT_CHUNK", 4)  # the products summed over several runs of points
     rng = np.random.default_rng(1)
     n_c, n_p, pc, pp, ng = 4, 6, 5, 3, 2
     cam = np.repeat(np.arange(n_c), n_p)
@@ -241,7 +236,6 @@ def test_schur_step_equals_the_dense_damped_solve(sparse, pairs_listed, monkeypa
     Jc, Jp, Jg = rng.normal(size=(m, 2, pc)), rng.normal(size=(m, 2, pp)), rng.normal(size=(m, 2, ng))
     e = rng.normal(size=(m, 2))
     st = pr._Structure(cam, pt, n_c, n_p)
-    assert (st.pairs is not None) == pairs_listed
     U = st.per_camera(Jc, Jc)
     gc = st.per_camera(Jc, e)
     V = pr._block_sums(st.by_pt, np.matmul(np.swapaxes(Jp, 1, 2), Jp))
@@ -292,7 +286,15 @@ def test_sparse_reduced_system_gives_the_dense_result(monkeypatch):
     sparse = projective_bundle_adjust(P0, X0, tracks, ProjectiveBAOptions(rounds=1))
     assert sparse.iterations == dense.iterations
     np.testing.assert_allclose(sparse.residuals, dense.residuals, atol=1e-6)
-    monkeypatch.setattr(pr, "MAX_OBSERVATION_PAIRS", 0)  # long tracks: the system from one sparse product
-    product = projective_bundle_adjust(P0, X0, tracks, ProjectiveBAOptions(rounds=1))
-    assert product.iterations == dense.iterations
-    np.testing.assert_allclose(product.residuals, dense.residuals, atol=1e-6)
+
+
+def test_long_tracks_solved_jointly_on_fewer_views_still_reach_the_truth(monkeypatch):
+    """Past MAX_OBSERVATION_PAIRS the joint solve keeps fewer views of each track, then the points are refined
+    on all: noise-free, back to the truth on every observation."""
+    scene, tracks, kept, P0, X0, _ = _problem(noise=0.0, seed=13, points=200)
+    L = tracks.lengths
+    monkeypatch.setattr(pr, "MAX_OBSERVATION_PAIRS", int((L * (L - 1) // 2).sum()) // 3)
+    r = projective_bundle_adjust(P0, X0, tracks, ProjectiveBAOptions(rounds=1, function_tolerance=1e-14))
+    assert r.rounds[0]["joint_observations"] < r.rounds[0]["observations"] == len(tracks.track)
+    assert r.mean_error_before > 1.0
+    assert np.nanmax(np.linalg.norm(r.residuals, axis=1)) < 1e-6
