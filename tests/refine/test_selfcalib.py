@@ -73,12 +73,16 @@ def test_noise_free_upgrade_is_exact(layout):
     assert ref.info["H_fit"] < 1e-9
 
 
-def test_the_sparse_solver_frees_the_shared_focal_length_too(monkeypatch):
+@pytest.mark.parametrize("views", ["all", "fewer"])
+def test_the_sparse_solver_frees_the_shared_focal_length_too(views, monkeypatch):
     """Past DENSE_LIMIT (about 1000 cameras for the Euclidean step) the reduced system is sparse; the
-    final adjustment, which frees the shared focal length, must run there and stay exact."""
+    final adjustment, which frees the shared focal length, must run there and stay exact, also when
+    long tracks (past MAX_OBSERVATION_PAIRS) leave it fewer views of each."""
     import core.refine.projective as pr
 
     monkeypatch.setattr(pr, "DENSE_LIMIT", 0)
+    if views == "fewer":
+        monkeypatch.setattr(pr, "MAX_OBSERVATION_PAIRS", 2000)  # tracks of 8 views: 5600 pairs
     rng = np.random.default_rng(1)
     scene = make_scene(SceneOptions(layout="random", n_cameras=8, n_points=200, seed=1))
     tracks, kept = tracks_from_scene(scene, 0.0, rng)
