@@ -215,10 +215,10 @@ def _huber_weights(e: np.ndarray, huber: float) -> np.ndarray:
 
 # The reduced camera system couples every two views of a point: its blocks come from the list of those pairs of
 # observations, which costs memory (about 80 bytes a pair while it is built, 1.3 GiB here) and time with the
-# square of the tracks' lengths (an uncalibrated 1000-camera KITTI trajectory, tracks of 38 views, had 227
+# square of the tracks' lengths (an uncalibrated 1000-camera KITTI trajectory, tracks of 59 views, has 143
 # million pairs). A joint solve keeps at most this many pairs: past it, each track keeps the views that fit,
-# spread along it (`joint_observations`), and the points are then refined alone on all their views. Golden
-# Statue (the largest of the paper's track files) has 2.0 million pairs, a 250-frame trajectory 7.0 million.
+# spread along it (`joint_observations`), and the points are then refined alone on all their views. The
+# paper's track files have at most 0.5 million pairs (Sphinx), a 250-frame trajectory 7.0 million.
 MAX_OBSERVATION_PAIRS = 2 ** 24
 
 
