@@ -451,6 +451,11 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
         if not m.metric:
             m = _upgrade(m, options, cancel, _span(progress, at(0.0), at(upgraded), f"{name}: metric upgrade"),
                          None if inputs is None else inputs.tracks)
+            unplaced = m.info["metric_upgrade"]["unplaced"]
+            if unplaced:
+                notes.append(f"{name}: {unplaced} camera(s) are not registered: the self-calibration's plane at "
+                             "infinity runs through their centres")
+                log.warning("%s", notes[-1])
         held = registered_images(out, m.n_images)
         if held[m.registered].all():
             notes.append(f"{name} is left out: its cameras are all in a larger model")
@@ -579,7 +584,7 @@ def _upgrade(m: Model, options: PipelineOptions, cancel, progress=None, input_tr
     good = np.all(np.isfinite(pts), axis=1)
     t = m.tracks.select(good)
     colors = None if m.colors is None else m.colors[good]
-    focal = {"focal_px": float(np.median(K[reg, 0, 0])),
+    focal = {"focal_px": float(np.median(K[reg, 0, 0])), "unplaced": int(up.info.get("unplaced", 0)),
              "focal_std_rel": up.info.get("focal_std_rel"), "focal_at_bound": bool(up.info.get("focal_at_bound", False))}
     info = dict(m.info, metric_upgrade=focal, projective_ba=projective_ba)
     return Model(m.names, m.sizes, reg, Pm, pts[good], t, K=K, R=up.R, C=up.C, colors=colors, metric=True, info=info)

@@ -458,7 +458,7 @@ def _similarity_to_reference(R, C, ref):
     """4x4 S (world -> new world) putting camera ref at the origin with R = I and
     the median distance from it to the other cameras at 1."""
     d = np.linalg.norm(C - C[ref], axis=1)
-    d = d[np.arange(len(C)) != ref]
+    d = d[(np.arange(len(C)) != ref) & np.isfinite(d)]
     s = float(np.median(d)) if len(d) and np.median(d) > 1e-12 else 1.0
     S = np.eye(4)
     S[:3, :3] = R[ref] / s
@@ -467,7 +467,9 @@ def _similarity_to_reference(R, C, ref):
 
 
 def _cheirality(R, C, Xh, cam, pt):
-    """Fraction of observations (cam, pt) with a positive depth (finite points only)."""
+    """Fraction of observations (cam, pt) with a positive depth (finite points and cameras only)."""
+    placed = np.isfinite(C[cam]).all(axis=1)
+    cam, pt = cam[placed], pt[placed]
     X = Xh[pt]
     depth = np.einsum("kj,kj->k", R[cam, 2], X[:, :3] - X[:, 3:] * C[cam]) * np.sign(X[:, 3])
     fin = np.abs(X[:, 3]) > 1e-12 * np.linalg.norm(X, axis=1)
@@ -519,14 +521,24 @@ def _least_cost(candidates: list[tuple]) -> tuple:
     return tied[(len(tied) - 1) // 2]
 
 
+# The best start may put its plane at infinity through a few cameras' centres: a projective BA leaves the
+# centre of a camera that stood still free (on a 1000-camera KITTI trajectory, 15 cameras at two stops had
+# no pose under any start, and with them every start was dropped). Those cameras are left unregistered and
+# the rest upgraded again, at most this many times (that trajectory took three).
+MAX_UPGRADE_PASSES = 5
+
+
 def metric_upgrade(P: np.ndarray, sizes: np.ndarray, X: np.ndarray | None = None, tracks: Tracks | None = None,
-                   options: SelfCalibOptions = SelfCalibOptions(), progress=None, cancel=None) -> MetricUpgrade:
+                   options: SelfCalibOptions = SelfCalibOptions(), progress=None, cancel=None,
+                   _unplaced: int = 0, _passes: int = 0) -> MetricUpgrade:
     """Upgrade projective cameras P (n, 3, 4, pixels, NaN = unregistered) to metric.
 
     sizes (n, 2): image width and height. X ((N, 3) or (N, 4)) resolves the
     point reflection by cheirality; with tracks (observations of X), the
     cheirality count uses the observed pairs and near-critical motion gets the
-    Euclidean focal search (see the module docstring).
+    Euclidean focal search (see the module docstring). Cameras that the chosen
+    upgrade cannot place (see MAX_UPGRADE_PASSES) come back unregistered,
+    and info["unplaced"] counts them.
     """
     P = np.asarray(P, float)
     sizes = np.asarray(sizes, float)
@@ -568,24 +580,33 @@ def metric_upgrade(P: np.ndarray, sizes: np.ndarray, X: np.ndarray | None = None
             p, f, cost = _solve_pf(frame, p0, fs, shared, options)
             if not (np.all(np.isfinite(p)) and np.isfinite(f) and f > 0):
                 continue
-            frac = 1.0
-            if obs is not None:
-                _, _, R, C, Xm, frac, _ = _upgrade_from(frame, P, p, f, reg_idx, Xh, obs)
-                if not np.all(np.isfinite(R)):
-                    continue
-            candidates.append((cost, frac, p, f))
+            _, _, R, C, Xm, frac, _ = _upgrade_from(frame, P, p, f, reg_idx, Xh, obs)
+            if obs is None:
+                frac = 1.0
+            if np.count_nonzero(np.isfinite(C).all(axis=1)) >= 3:
+                candidates.append((cost, frac, p, f))
     if not candidates:
         raise ReconstructionError("self-calibration failed: no start converged")
     best_frac = max(c[1] for c in candidates)
     admissible = [c for c in candidates if c[1] >= best_frac - 0.02]
     cost, frac, p, f = _least_cost(admissible)
+    unplaced = ~np.isfinite(_upgrade_from(frame, P, p, f, reg_idx, None, None)[3]).all(axis=1)
+    if unplaced.any():
+        # the start's plane at infinity runs through these cameras' centres: the others, again without them
+        if _passes + 1 >= MAX_UPGRADE_PASSES or n_reg - int(unplaced.sum()) < 3:
+            raise ReconstructionError(f"self-calibration failed: after {_passes + 1} pass(es) its best start still "
+                                      f"leaves {int(unplaced.sum())} of {n_reg} cameras without a finite pose")
+        P = P.copy()
+        P[reg_idx[unplaced]] = np.nan
+        return metric_upgrade(P, sizes, X, tracks, options, progress, cancel,
+                              _unplaced=_unplaced + int(unplaced.sum()), _passes=_passes + 1)
     if progress is not None:
         progress(0.3, f"self-calibration: focal {f * sizes[reg_idx].max(axis=1).mean():.1f} px, cost {cost:.3g}")
     H, K, R, C, Xm, frac, ok = _upgrade_from(frame, P, p, f, reg_idx, Xh, obs) if obs is not None else \
         _upgrade_from(frame, P, p, f, reg_idx, None, None)
     smax = sizes[reg_idx].max(axis=1)
     info = {"shared_focal": shared, "constraint_cost": cost, "cheirality": frac if obs is not None else float("nan"),
-            "refined": False,
+            "refined": False, "unplaced": _unplaced,
             "candidates": [(float(c[0]), float(c[1]), float(c[3])) for c in candidates],
             "focal_algebraic_px": float(f * smax[ref])}
     max_rot = float(np.max(rotation_angle_deg(R @ R[ref].T)))
@@ -691,12 +712,17 @@ def _focal_search(frame, P, reg_idx, sizes, Xh, tracks, reg, p_alg, f_alg, o: Se
         p = p if c1 <= c2 else p2
         H, _K, R, C, Xm, _frac, _ok = _upgrade_from(frame, P, p, f, reg_idx, Xh, (cam_s, trk_s))
         starts = [(R, C, Xm[pts[sub]], np.array([f, 0.0, 0.0]))]
-        if memo:
-            near = min(memo, key=lambda k: abs(k - logf))
-            _c, (_H, Rn, Cn, Xn, _f, _p, thn) = memo[near]
+        done = [k for k in memo if memo[k][1] is not None]
+        if done:
+            _c, (_H, Rn, Cn, Xn, _f, _p, thn) = memo[min(done, key=lambda k: abs(k - logf))]
             starts.append((Rn, Cn, Xn, np.array([f, thn[1], thn[2]])))
+        # a start whose plane at infinity runs through a camera's centre leaves it no pose: not a start
         init = [robust_cost(probe.evaluate((s[0], s[1], s[2] / np.linalg.norm(s[2], axis=1, keepdims=True), s[3])),
-                            o.huber_px) for s in starts]
+                            o.huber_px) if np.isfinite(s[0]).all() and np.isfinite(s[1]).all() else np.inf
+                for s in starts]
+        if not np.isfinite(min(init)):
+            memo[key] = (np.inf, None)
+            return np.inf
         R0, C0, X0, th0 = starts[int(np.argmin(init))]
         Rb, Cb, Xb, th, cost, rep = euclidean_adjust(sizes[reg_idx], th0, R0, C0, X0, cam_s, pt_s, xy_s, free, prior,
                                                      o.huber_px, o.ba_iterations, tolerance=1e-6)
@@ -716,13 +742,15 @@ def _focal_search(frame, P, reg_idx, sizes, Xh, tracks, reg, p_alg, f_alg, o: Se
         if progress is not None:
             progress(0.3 + 0.5 * (k + 1) / len(grid), f"focal search: {np.exp(g) * smax[0]:.0f} px")
     costs = np.array(costs)
+    if not np.isfinite(costs).any():
+        return None
     b = int(np.argmin(costs))
     _c, (_H, Rg, Cg, _Xg, f_grid, _p, th) = memo[round(float(grid[b]), 9)]
     # how well the images fix f: the profile's curvature in log f around its
     # minimum, against the noise level (cost / observations), scaled from the
     # grid's subset to all tracks. Approximate: a coarse grid, one parabola.
     std_rel = np.inf
-    if 0 < b < len(grid) - 1:
+    if 0 < b < len(grid) - 1 and np.isfinite(costs[b - 1]) and np.isfinite(costs[b + 1]):
         h = grid[1] - grid[0]
         curv = (costs[b - 1] - 2 * costs[b] + costs[b + 1]) / (2 * h * h)
         sigma2 = costs[b] / max(len(cam_s), 1)

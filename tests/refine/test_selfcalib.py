@@ -222,6 +222,23 @@ def test_a_camera_without_a_finite_centre_is_flagged_not_raised():
     np.testing.assert_allclose(K2[[0, 2]], np.repeat(K[None], 2, 0), rtol=1e-10, atol=1e-9)
 
 
+@pytest.mark.parametrize("search", ["never", "always"])
+def test_a_camera_the_upgrade_cannot_place_is_left_out_and_the_rest_stay_exact(search):
+    """A camera no plane at infinity gives a pose (a rank-2 P, as a projective BA can leave a camera that stood
+    still, its centre free): it is unregistered and counted, the others are upgraded exactly. It used to make
+    every start fail, and with it the whole model."""
+    rng = np.random.default_rng(1)
+    scene = make_scene(SceneOptions(layout="random", n_cameras=9, n_points=200, seed=1))
+    tracks, kept = tracks_from_scene(scene, 0.0, rng)
+    P, X = _projective(scene, kept, random_projective(rng))
+    P[4, 2] = 0.0
+    up = metric_upgrade(P, scene.sizes, X, tracks, SelfCalibOptions(focal_search=search))
+    assert up.registered.tolist() == [True] * 4 + [False] + [True] * 4 and up.info["unplaced"] == 1
+    good = up.registered
+    assert np.max(np.abs(up.focal[good] / scene.K[good, 0, 0] - 1)) < 1e-6
+    assert np.isnan(up.R[4]).all()
+
+
 def test_euclidean_jacobian_matches_finite_differences():
     from test_projective_ba import _dense_jacobian, _numeric_jacobian
 
