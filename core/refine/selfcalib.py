@@ -521,10 +521,11 @@ def _least_cost(candidates: list[tuple]) -> tuple:
     return tied[(len(tied) - 1) // 2]
 
 
-# The best start may put its plane at infinity through a few cameras' centres: a projective BA leaves the
-# centre of a camera that stood still free (on a 1000-camera KITTI trajectory, 15 cameras at two stops had
-# no pose under any start, and with them every start was dropped). Those cameras are left unregistered and
-# the rest upgraded again, at most this many times (that trajectory took three).
+# The best start may put its plane at infinity through a few cameras' centres. On a 1000-camera KITTI
+# trajectory after projective BA, 7 to 11 cameras had no pose under each start, all of them in two runs
+# (frames 40-47 and 870-876) where the trajectory passes along the same street a second time, and with them
+# every start was dropped. Such cameras are left unregistered and the rest upgraded again, at most this
+# many times (that trajectory took three).
 MAX_UPGRADE_PASSES = 5
 
 

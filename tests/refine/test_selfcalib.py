@@ -224,9 +224,8 @@ def test_a_camera_without_a_finite_centre_is_flagged_not_raised():
 
 @pytest.mark.parametrize("search", ["never", "always"])
 def test_a_camera_the_upgrade_cannot_place_is_left_out_and_the_rest_stay_exact(search):
-    """A camera no plane at infinity gives a pose (a rank-2 P, as a projective BA can leave a camera that stood
-    still, its centre free): it is unregistered and counted, the others are upgraded exactly. It used to make
-    every start fail, and with it the whole model."""
+    """A camera no plane at infinity gives a pose (a rank-2 P): it is unregistered and counted, the others are
+    upgraded exactly. Such cameras used to make every start fail, and with it the whole model."""
     rng = np.random.default_rng(1)
     scene = make_scene(SceneOptions(layout="random", n_cameras=9, n_points=200, seed=1))
     tracks, kept = tracks_from_scene(scene, 0.0, rng)
