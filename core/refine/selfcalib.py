@@ -507,7 +507,7 @@ COST_TIE = 1e-3  # relative: starts whose costs differ by less are equally suppo
 
 
 def _least_cost(candidates: list[tuple]) -> tuple:
-    """The (cost, frac, p, f) of least cost; among starts tied within COST_TIE, the one of median focal.
+    """The (cost, frac, p, f, ...) of least cost; among starts tied within COST_TIE, the one of median focal.
 
     Near a critical motion the cost is flat along the focal length: on 10
     KITTI frames turning 0.5 degrees, 18 starts ended within 1e-3 of one
@@ -584,13 +584,15 @@ def metric_upgrade(P: np.ndarray, sizes: np.ndarray, X: np.ndarray | None = None
             _, _, R, C, Xm, frac, _ = _upgrade_from(frame, P, p, f, reg_idx, Xh, obs)
             if obs is None:
                 frac = 1.0
-            if np.count_nonzero(np.isfinite(C).all(axis=1)) >= 3:
-                candidates.append((cost, frac, p, f))
+            placed = np.isfinite(C).all(axis=1)
+            if np.count_nonzero(placed) >= 3:
+                candidates.append((cost, frac, p, f, bool(placed.all())))
     if not candidates:
         raise ReconstructionError("self-calibration failed: no start converged")
-    best_frac = max(c[1] for c in candidates)
-    admissible = [c for c in candidates if c[1] >= best_frac - 0.02]
-    cost, frac, p, f = _least_cost(admissible)
+    pool = [c for c in candidates if c[4]] or candidates  # starts that place every camera, where there are any
+    best_frac = max(c[1] for c in pool)
+    admissible = [c for c in pool if c[1] >= best_frac - 0.02]
+    cost, frac, p, f, _ = _least_cost(admissible)
     unplaced = ~np.isfinite(_upgrade_from(frame, P, p, f, reg_idx, None, None)[3]).all(axis=1)
     if unplaced.any():
         # the start's plane at infinity runs through these cameras' centres: the others, again without them
