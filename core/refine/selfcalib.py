@@ -582,18 +582,16 @@ def metric_upgrade(P: np.ndarray, sizes: np.ndarray, X: np.ndarray | None = None
             if not (np.all(np.isfinite(p)) and np.isfinite(f) and f > 0):
                 continue
             _, _, R, C, Xm, frac, _ = _upgrade_from(frame, P, p, f, reg_idx, Xh, obs)
-            if obs is None:
-                frac = 1.0
             placed = np.isfinite(C).all(axis=1)
             if np.count_nonzero(placed) >= 3:
-                candidates.append((cost, frac, p, f, bool(placed.all())))
+                candidates.append((cost, frac, p, f, placed))
     if not candidates:
         raise ReconstructionError("self-calibration failed: no start converged")
-    pool = [c for c in candidates if c[4]] or candidates  # starts that place every camera, where there are any
+    pool = [c for c in candidates if c[4].all()] or candidates  # starts that place every camera, if any
     best_frac = max(c[1] for c in pool)
     admissible = [c for c in pool if c[1] >= best_frac - 0.02]
-    cost, frac, p, f, _ = _least_cost(admissible)
-    unplaced = ~np.isfinite(_upgrade_from(frame, P, p, f, reg_idx, None, None)[3]).all(axis=1)
+    cost, frac, p, f, placed = _least_cost(admissible)
+    unplaced = ~placed
     if unplaced.any():
         # the start's plane at infinity runs through these cameras' centres: the others, again without them
         if _passes + 1 >= MAX_UPGRADE_PASSES or n_reg - int(unplaced.sum()) < 3:
