@@ -116,10 +116,17 @@ def calibrated_path(graph: ViewGraph, method: str) -> bool:
 def choose_method(graph: ViewGraph, options: CoverOptions = CoverOptions(), seed: int = 0) -> tuple[str, dict]:
     """`auto`: R4 for uncalibrated input whose whole set of cameras is on one line, VC otherwise.
 
-    One line means every candidate triplet collinear, and the whole set held
-    to the triplets' own tolerance (their angle threshold): every camera's
-    baselines, by their median, within that angle of one axis
-    (`recovery/one_line.py`). Calibrated input always gets VC: with the
+    One line means the whole set held to the triplets' own tolerance (their
+    angle threshold): every camera's baselines, by their median, within that
+    angle of one axis (`recovery/one_line.py`). It is measured when most
+    candidate triplets are collinear, not only when all are: the per-triplet
+    test misjudges a triplet near its threshold. On every fifth of KITTI 06's
+    first 50 frames (a straight road, baselines within 1.4 deg of one line)
+    one of 105 came out in general position on an AMD EPYC machine, where
+    OpenCV's SIFT keypoints differ in their last digits from other CPUs' (its
+    dispatch level changes them), so auto picked VC there and its
+    self-calibration failed (R4: 804 px before BA, the truth 707 px), where
+    the same test had passed elsewhere. Calibrated input always gets VC: with the
     centres re-solved from the tracks R4 was never measured better there
     (the same errors to four decimals on the synthetic line and KITTI
     scenes, 3 seeds), and on a straight 300-camera KITTI window its one
@@ -137,19 +144,24 @@ def choose_method(graph: ViewGraph, options: CoverOptions = CoverOptions(), seed
     ratio, cos, col = measure_triplets(graph, cand, options)
     frac = float(col.mean())
     limit = float(np.degrees(np.arccos(options.angle_cos_threshold)))
-    spread = baseline_spread_deg(graph, options.min_inliers, seed) if frac == 1.0 else None
-    one_line = frac == 1.0 and spread <= limit
+    # calibrated input gets VC either way: its spread is only measured, for the report, when every triplet is
+    # collinear (as before), which spares large calibrated graphs the rotation averaging it takes
+    measured = frac == 1.0 or (frac > 0.5 and not graph.calibrated)
+    spread = baseline_spread_deg(graph, options.min_inliers, seed) if measured else None
+    one_line = spread is not None and spread <= limit
     method = R4.name if one_line and not graph.calibrated else VC.name
-    if frac < 1.0:
-        why = f"{(~col).sum()} of {len(col)} candidate triplets are in general position"
+    general = f"{(~col).sum()} of {len(col)} candidate triplets are in general position"
+    lead = "every candidate triplet is collinear" if frac == 1.0 else general + " by their own test"
+    if spread is None:
+        why = general
     elif not one_line:
-        why = (f"every candidate triplet is collinear, but the cameras are not on one line: a camera's baselines are "
-               f"{spread:.1f} deg off the set's axis (an arc, a turn or a loop; R4 assumes one line)")
+        why = (f"{lead}, but the cameras are not on one line: a camera's baselines are {spread:.1f} deg off the "
+               "set's axis (an arc, a turn or a loop; R4 assumes one line)")
     elif method == VC.name:
         why = (f"the cameras are on one line (every camera's baselines within {spread:.1f} deg of it), and the "
                "input is calibrated: there VC is as accurate as R4 and holds long sequences, where R4 drifts")
     else:
-        why = f"every candidate triplet is collinear, and every camera's baselines are within {spread:.1f} deg of one line"
+        why = f"{lead}, and every camera's baselines are within {spread:.1f} deg of one line"
     return method, {
         "picked": method, "reason": why, "candidate_triplets": int(len(cand)),
         "collinear_fraction": frac, "median_angle_cos": float(np.median(cos)),

@@ -218,7 +218,11 @@ def test_kitti_uncalibrated_self_calibrates(tmp_path, frames, focal_tol):
     there, so its tensors differ at 1e-6 between the kernels. Its algebraic
     upgrade then gave 0.3 or 59 px, and only the first went on to the focal
     search (the second failed the run) until an algebraic focal length out of
-    range was sent to the search too.
+    range was sent to the search too. On an AMD EPYC machine (AVX2, whose
+    SIFT keypoints differ in their last digits) one of every fifth frame's
+    105 candidate triplets came out in general position, auto picked VC, and
+    its self-calibration failed (50 px); auto now measures one line when most
+    triplets are collinear, and picks R4 (baselines within 1.4 deg).
     """
     folder = kitti_frames(tmp_path, frames)
     out = tmp_path / "unc"
