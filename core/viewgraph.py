@@ -98,14 +98,18 @@ class ViewGraph:
         first = np.r_[0, np.flatnonzero(np.diff(t.track)) + 1]
         return np.concatenate(self.colors)[offsets[t.image[first]] + t.keypoint[first]].astype(np.uint8)
 
-    def components(self, min_size: int = 1) -> list[np.ndarray]:
-        """Connected components of the viewing graph, largest first."""
+    def adjacency(self):
+        """The pairs as a sparse (n, n) matrix (one entry per pair, i < j), for scipy's graph routines."""
         from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
 
         n = self.n_images
-        a = coo_matrix((np.ones(len(self.pairs)), (self.pairs[:, 0], self.pairs[:, 1])), shape=(n, n))
-        _, labels = connected_components(a, directed=False)
+        return coo_matrix((np.ones(len(self.pairs)), (self.pairs[:, 0], self.pairs[:, 1])), shape=(n, n)).tocsr()
+
+    def components(self, min_size: int = 1) -> list[np.ndarray]:
+        """Connected components of the viewing graph, largest first."""
+        from scipy.sparse.csgraph import connected_components
+
+        _, labels = connected_components(self.adjacency(), directed=False)
         comps = [np.flatnonzero(labels == c) for c in np.unique(labels)]
         comps = [c for c in comps if len(c) >= min_size]
         return sorted(comps, key=len, reverse=True)
