@@ -20,7 +20,8 @@ from PySide6.QtWidgets import QGridLayout, QLabel, QProgressBar, QWidget
 
 from core.pipeline import STAGES
 
-LABELS = {"features": "Features", "matching": "Matching", "cover": "Triplet cover", "averaging": "Averaging",
+LABELS = {"features": "Features", "matching": "Matching", "calibration": "Self-calibration",
+          "cover": "Triplet cover", "averaging": "Averaging",
           "recovery": "Recovery", "bundle_adjustment": "Bundle adjustment"}  # one per core.pipeline.STAGES
 UPPER_BOUND_ETA = {"averaging"}  # fraction is iterations / max_iterations
 

@@ -1,4 +1,4 @@
-"""The staged pipeline: input -> features -> matching -> cover -> averaging -> recovery -> BA.
+"""The staged pipeline: input -> features -> matching -> calibration -> cover -> averaging -> recovery -> BA.
 
 One function per stage, with typed inputs and outputs, a progress callback
 `progress(stage, fraction, message)` and a cancel flag `cancel() -> bool`
@@ -53,10 +53,11 @@ from .solver import (Averaged, SolverOptions, add_virtual_cameras, average_tenso
                      calibrated_path, choose_method, recover_models)
 from .tracks import Tracks, build_tracks
 from .viewgraph import ViewGraph
+from .windowed_calibration import calibrate_on_windows, needs_windows, with_intrinsics
 
 log = logging.getLogger(__name__)
 
-STAGES = ("features", "matching", "cover", "averaging", "recovery", "bundle_adjustment")
+STAGES = ("features", "matching", "calibration", "cover", "averaging", "recovery", "bundle_adjustment")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 
 
@@ -131,6 +132,17 @@ class Inputs:
     calibration_source: str
     images_dir: Path | None = None
     focal_prior: bool = False  # K is a prior to refine (EXIF, --focal, a database's prior), not a calibration
+    # K came from the calibration stage's windows: the input itself is uncalibrated (uncalibrated() gives it)
+    windowed: bool = False
+
+    def uncalibrated(self) -> Inputs:
+        """The input as it was read, before the calibration stage gave it a K."""
+        if not self.windowed:
+            return self
+        info = dict(self.graph.info)
+        before = info.pop("windowed_calibration")["calibration_source"]
+        return replace(self, graph=replace(self.graph, K=None, E=None, info=info), calibration_source=before,
+                       focal_prior=False, windowed=False)
 
 
 @dataclass
@@ -179,6 +191,7 @@ class Result:
         extra = {
             "input": {"kind": self.inputs.kind, "path": str(self.inputs.path)},
             "calibration_source": self.inputs.calibration_source,
+            "windowed_calibration": g.info.get("windowed_calibration"),
             "method_decision": self.decision,
             "averaging": {"setting": self.averaged.method, "iterations": self.averaged.result.iterations,
                           "converged": self.averaged.result.converged,
@@ -420,6 +433,7 @@ def run_recovery(inputs: Inputs, averaged: Averaged, options: PipelineOptions, p
         raise ReconstructionError("no group of 3 or more cameras could be stitched together")
     for k, m in enumerate(models):  # what refinement needs to know: the calibration, and which part it is
         m.info["focal_prior"] = inputs.focal_prior
+        m.info["self_calibrated"] = inputs.windowed
         m.info["part"] = k
     return models
 
@@ -592,7 +606,7 @@ def _upgrade(m: Model, options: PipelineOptions, cancel, progress=None, input_tr
 
 def refines_focal(m: Model, options: PipelineOptions) -> bool:
     """Whether bundle adjustment refines `m`'s focal length (see PipelineOptions.refine_focal)."""
-    if not m.metric:
+    if not m.metric or m.info.get("self_calibrated"):
         return True  # self-calibration's estimate
     return options.refine_focal == "on" or (options.refine_focal == "auto" and bool(m.info.get("focal_prior")))
 
@@ -606,9 +620,12 @@ def focal_warning(m: Model) -> str | None:
     bundle adjustment moved a prior (EXIF, --focal) far."""
     f = m.info.get("focal")
     if f and f["refined_in_ba"] and abs(f["final_px"] / f["prior_px"] - 1) > FOCAL_PRIOR_CHANGE:
-        return (f"bundle adjustment moved the focal length from its prior {f['prior_px']:.0f} px to "
-                f"{f['final_px']:.0f} px ({100 * (f['final_px'] / f['prior_px'] - 1):+.0f} %): the EXIF or "
-                "--focal value may be wrong for these images (a crop, a converter, a zoom)")
+        moved = (f"bundle adjustment moved the focal length from {f['prior_px']:.0f} px to {f['final_px']:.0f} px "
+                 f"({100 * (f['final_px'] / f['prior_px'] - 1):+.0f} %)")
+        if m.info.get("self_calibrated"):
+            return (f"{moved}, where the windows' self-calibration had put it: the images pin it down poorly (a "
+                    "straight road is close to a critical motion); give --focal or --calibration for a metric result")
+        return f"{moved}, its prior: the EXIF or --focal value may be wrong for these images (a crop, a converter, a zoom)"
     up = m.info.get("metric_upgrade")
     if not up:
         return None
@@ -665,6 +682,38 @@ def _input_summary(made: dict) -> dict:
                         + f", {i.tracks.n_tracks:,} tracks; calibration: {i.calibration_source}"}
 
 
+def _calibrate(r: _Run, made: dict) -> dict:
+    """A long uncalibrated input self-calibrated on windows and made calibrated (`windowed_calibration`)."""
+    inputs = made["inputs"].uncalibrated()  # a rerun from this stage starts from the input as read
+    if not needs_windows(inputs.graph):
+        return {"inputs": inputs}
+    # the windows run VC with the other defaults (BA, which is what fixes f) and the run's seed, so the K they
+    # give does not hinge on the run's other settings and a change to those reuses it. VC, not auto: a
+    # straight window is one line, where auto picks R4, and R4's one chain of triplets registered 28 of a
+    # window's 60 cameras on the 150-camera scale scene (VC: all 60)
+    o = PipelineOptions(method="vc", intrinsics=Intrinsics("none"), frontend=r.options.frontend, seed=r.options.seed)
+
+    def reconstruct(graph: ViewGraph, say) -> list[Model]:
+        window = Inputs(inputs.kind, inputs.path, graph, build_tracks(graph), inputs.calibration_source)
+        step = None if say is None else (lambda stage, f, msg="": say((STAGES.index(stage) + f) / len(STAGES), msg))
+        return run(inputs.path, o, step, r.cancel, inputs=window).models
+
+    K, info = calibrate_on_windows(inputs.graph, reconstruct, for_stage(r.progress, "calibration"))
+    info["calibration_source"] = inputs.calibration_source
+    source = (f"self-calibrated on {info['windows_used']} of {len(info['windows'])} windows of {info['window_size']} "
+              f"images: focal {info['focal_px']:.1f} px (std {100 * info['focal_std_rel']:.1f} %), refined in "
+              "bundle adjustment")
+    return {"inputs": replace(inputs, graph=with_intrinsics(inputs.graph, K, info), calibration_source=source,
+                              focal_prior=True, windowed=True)}
+
+
+def _calibration_summary(made: dict) -> dict:
+    i = made["inputs"]
+    if i.windowed:
+        return {"calibration": i.calibration_source}
+    return {"calibration": "calibrated input" if i.graph.calibrated else "self-calibration in one piece, in BA"}
+
+
 def _cover(r: _Run, made: dict) -> dict:
     method, decision, cover = make_cover(made["inputs"].graph, r.options, r.progress)
     return {"method": method, "decision": decision, "cover": cover}
@@ -712,6 +761,8 @@ def _refine_summary(made: dict) -> dict:
 STAGE_TABLE = (
     Stage("input", ("features", "matching"), ("inputs",), _input_key,
           lambda r, made: {"inputs": load_input(r.path, r.options, r.progress, r.cancel, r.cache)}, _input_summary),
+    Stage("calibration", ("calibration",), ("inputs",), lambda p, o: o.seed,
+          _calibrate, _calibration_summary),
     Stage("cover", ("cover",), ("method", "decision", "cover"), _cover_key,
           _cover, _cover_summary),
     Stage("averaging", ("averaging",), ("averaged",), lambda p, o: (o.solver, o.seed),

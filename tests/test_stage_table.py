@@ -25,19 +25,22 @@ def test_stages_report_in_table_order_and_a_rerun_reuses_the_unchanged_ones(inpu
     first = pipeline.run(inputs.path, o, inputs=inputs, on_stage=events.append)
     assert [(e.stage, e.kind) for e in events] == (
         [("features", "reused"), ("matching", "reused")]
-        + [(s, k) for s in ("cover", "averaging", "recovery", "bundle_adjustment") for k in ("started", "finished")])
+        + [(s, k) for s in ("calibration", "cover", "averaging", "recovery", "bundle_adjustment")
+           for k in ("started", "finished")])
     finished = {e.stage: e for e in events if e.kind == "finished"}
     assert all(finished[s].seconds == first.timings[s] for s in finished)
     assert "triplets kept" in finished["cover"].summary and finished["bundle_adjustment"].summary == "off"
+    assert finished["calibration"].summary == "calibrated input" and first.inputs is inputs
 
-    # auto samples matches to pick the method, so its seed is the cover's; a given method's is averaging's
-    assert pipeline.first_stage_to_run(first, inputs.path, inputs.path, replace(o, seed=3)) == "cover"
+    # the seed is the calibration's (a long uncalibrated input's windows run with it), so it reruns from
+    # there; auto's samples make it the cover's too, and a given method's is averaging's
+    assert pipeline.first_stage_to_run(first, inputs.path, inputs.path, replace(o, seed=3)) == "calibration"
     o2 = replace(o, solver=replace(o.solver, max_triplet_matches=200))
     assert pipeline.first_stage_to_run(first, inputs.path, inputs.path, o2) == "averaging"
     events.clear()
     second = pipeline.run(inputs.path, o2, previous=first, start="averaging", on_stage=events.append)
     assert second.inputs is first.inputs and second.cover is first.cover and second.averaged is not first.averaged
-    assert [e.stage for e in events if e.kind == "reused"] == ["features", "matching", "cover"]
+    assert [e.stage for e in events if e.kind == "reused"] == ["features", "matching", "calibration", "cover"]
     assert second.timings["total"] == pytest.approx(sum(second.timings[s] for s in pipeline.STAGES))
 
 

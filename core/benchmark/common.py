@@ -74,6 +74,7 @@ def linea_on_graph(inputs, options, truth=None, refine: bool = True, cache=None)
     m1, m0 = r.models[0], r.models_before_ba[0]  # each model with its own before BA
     row = {"method_used": r.method, "seconds": r.timings["total"],
            "seconds_before_ba": sum(r.timings[s] for s in ("cover", "averaging", "recovery")),
+           "seconds_calibration": r.timings.get("calibration", 0.0),  # a long uncalibrated input's windows
            "registered_fraction": m1.n_registered / n, "n_models": len(r.models),
            "reprojection_px_before_ba": m0.mean_reprojection_error(),
            "triplets": int(r.cover.kept.sum()),

@@ -169,7 +169,7 @@ def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1, calibr
             return {"input": label, "n": n, "registered_fraction": 0.0, "total_s": time.perf_counter() - t0,
                     "peak_mb": max(mon.peak.values(), default=np.nan), "failed_in": mon.stage, "error": str(e),
                     **{f"{s}_mb": mon.peak.get(s, np.nan) for s in STAGES}}
-    timings = {s: r.timings[s] for s in ("cover", "averaging", "recovery", "bundle_adjustment")}
+    timings = {s: r.timings[s] for s in ("calibration", "cover", "averaging", "recovery", "bundle_adjustment")}
     m = r.models[0]
     extra = {"method": r.method, "pairs": len(graph.pairs), "no_baseline_pairs": len(graph.info["no_baseline_pairs"]),
              "triplets": int(r.cover.kept.sum()), "calibrated": calibrated,

@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 
 REPORT_KEYS = ("method", "calibrated", "n_images", "n_registered", "mean_reprojection_error_px",
                "mean_reprojection_error_px_before_ba", "timings_s", "triplets", "version")
-TIMING_KEYS = ("features", "matching", "cover", "averaging", "recovery", "bundle_adjustment", "total")
+TIMING_KEYS = ("features", "matching", "calibration", "cover", "averaging", "recovery", "bundle_adjustment", "total")
 TRIPLET_KEYS = ("total", "collinear", "virtual_cameras")
 
 

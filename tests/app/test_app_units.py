@@ -98,7 +98,8 @@ def test_first_stage_to_run(mixed):
     cov = replace(o.solver.cover, epipole_threshold=0.05)
     assert first_stage_to_run(r, path, path, replace(o, solver=replace(o.solver, cover=cov))) == "cover"
     assert first_stage_to_run(r, path, path, replace(o, method="r4")) == "cover"
-    assert first_stage_to_run(r, path, path, replace(o, seed=5)) == "averaging"
+    # the seed: from the calibration on, which self-calibrates a long uncalibrated input's windows with it
+    assert first_stage_to_run(r, path, path, replace(o, seed=5)) == "calibration"
     assert first_stage_to_run(r, path, path, replace(o, bundle_adjustment=True)) == "refine"
 
 

@@ -89,7 +89,7 @@ def test_cancel_terminates_the_bundle_adjustment_process(own_window):
     w.settings.ba.setChecked(False)  # a quick run from the refinement stage, with BA off
     w.outcomes.clear()
     assert w.run() and wait_until(lambda: w.outcomes, 60) and w.outcomes == ["done"]
-    assert w.last_record.reused == ["features", "matching", "cover", "averaging", "recovery"]
+    assert w.last_record.reused == ["features", "matching", "calibration", "cover", "averaging", "recovery"]
     old = w.result
     w.settings.ba.setChecked(True)  # now only BA runs: in its child process
     _run_and_wait_for(w, "bundle_adjustment")

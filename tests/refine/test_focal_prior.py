@@ -54,4 +54,4 @@ def test_a_prior_that_bundle_adjustment_moves_far_is_reported(scene_and_models):
     _, before = scene_and_models
     models, notes = pipeline.refine(_with_prior(before, 1.25, True), PipelineOptions())
     assert models[0].info["focal"]["refined_in_ba"]
-    assert len(notes) == 1 and "moved the focal length from its prior" in notes[0] and "-2" in notes[0]
+    assert len(notes) == 1 and "moved the focal length from" in notes[0] and "its prior" in notes[0] and "-2" in notes[0]
