@@ -72,6 +72,7 @@ def test_scale_images_and_tracks(tmp_path):
     assert image_row["registered_fraction"] == 1.0 and image_row["features_s"] > 0 and image_row["peak_mb"] > 50
     assert set(r["growth_exponents"]) <= {"cover", "averaging", "recovery", "bundle_adjustment"}
     assert "growth exponent" in out
+    assert r["complete"] and not list(tmp_path.glob("*.part"))  # each row was written as it came, then the whole
 
 
 def test_ablation_runs_every_configuration(tmp_path):

@@ -51,7 +51,10 @@ def write_json(path: Path, data) -> None:
             return str(o)
         return o
 
-    Path(path).write_text(json.dumps(plain(data), indent=2) + "\n")
+    path = Path(path)  # written beside and renamed: a benchmark stopped mid-write leaves the last whole file
+    part = path.with_name(path.name + ".part")
+    part.write_text(json.dumps(plain(data), indent=2) + "\n")
+    part.replace(path)
 
 
 def linea_on_graph(inputs, options, truth=None, refine: bool = True, cache=None) -> dict:

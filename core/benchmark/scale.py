@@ -227,6 +227,8 @@ def main(a) -> int:
     for n in a.cameras:
         track_rows.append(run_tracks(n, a.seed, a.method, a.threads, calibrated=not a.uncalibrated))
         print(markdown_table(track_rows[-1:], COLUMNS), flush=True)
+        # each size can take an hour: the rows so far are on disk before the next starts
+        write_json(out / "results.json", {"rows": rows + track_rows, "complete": False})
     rows += track_rows
     print("\n### time per stage\n\n" + markdown_table(rows, COLUMNS))
     print("\n### peak memory per stage (process and workers)\n\n" + markdown_table(rows, MEMORY))
@@ -242,6 +244,6 @@ def main(a) -> int:
         sizes = [r["n"] for r in track_rows]
         plot(out / "scale_time.png", {s: (sizes, [r.get(f"{s}_s", np.nan) for r in track_rows]) for s in slopes},
              "cameras", "time (s)", "Time per stage against n (log-log)", loglog=True)
-    write_json(out / "results.json", {"rows": rows, "growth_exponents": slopes})
+    write_json(out / "results.json", {"rows": rows, "growth_exponents": slopes, "complete": True})
     print(f"\nresults: {out / 'results.json'}")
     return 0
