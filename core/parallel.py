@@ -1,4 +1,5 @@
-"""The process pool that every per-image and per-pair job runs in, with progress and cancel between items.
+"""The process pool that every per-image and per-pair job runs in, with progress and cancel between items,
+and `run_in_processes` for the few long jobs that Cancel must stop while they run.
 
 Workers are spawned, not forked: OpenCV and pycolmap keep thread pools that
 do not survive a fork. This module imports nothing heavy, because a spawned
@@ -12,13 +13,16 @@ parent cancels the pool.
 from __future__ import annotations
 
 import contextlib
+import logging
 import multiprocessing
 import os
 import signal
+import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from multiprocessing.connection import wait as wait_for_messages
 from typing import Callable
 
-from .errors import Cancelled
+from .errors import Cancelled, LineaError, ReconstructionError
 from .progress import StepProgress
 
 CancelFlag = Callable[[], bool]
@@ -110,3 +114,95 @@ def parallel_map(fn, args_list: list[tuple], threads: int = 1, progress: StepPro
             ex.shutdown(wait=False, cancel_futures=True)
             raise
     return out
+
+
+class _SendLog(logging.Handler):
+    """A job's log records, sent to the parent, which logs them again under the same logger."""
+
+    def __init__(self, conn):
+        super().__init__(logging.INFO)
+        self.conn = conn
+
+    def emit(self, record):
+        with contextlib.suppress(Exception):
+            self.conn.send(("log", record.name, record.levelno, record.getMessage()))
+
+
+def _job(conn, fn, args) -> None:
+    """Child side of run_in_processes: fn(*args, report), and what it says, over `conn`."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent hears Ctrl-C and terminates its jobs
+    core_log = logging.getLogger("core")
+    core_log.setLevel(logging.INFO)
+    core_log.addHandler(_SendLog(conn))
+    try:
+        import pycolmap  # noqa: F401  (glog's crash handler, installed on import, would print a trace...)
+
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)  # ...when the parent terminates this job
+        result = fn(*args, lambda fraction, message="": conn.send(("progress", float(fraction), message)))
+        conn.send(("done", result))
+    except BaseException as e:
+        text = traceback.format_exc()
+        try:
+            conn.send(("error", e if isinstance(e, LineaError) else None, text))
+        except Exception:  # an exception that does not pickle
+            conn.send(("error", None, text))
+    finally:
+        conn.close()
+
+
+def run_in_processes(fn, args_list: list[tuple], threads: int = 1, cancel: CancelFlag | None = None,
+                     on_progress: Callable[[int, float, str], None] | None = None) -> list:
+    """[fn(*args, report) for args in args_list], each call in a spawned process of its own, `threads` at once.
+
+    For jobs of minutes (a window's whole reconstruction), where parallel_map's
+    cancel between items would come too late: `cancel()` is polled every 0.1 s
+    and terminates the running jobs (Cancelled), as does an error in one of
+    them. Every job runs in a child, whatever `threads`, with one BLAS thread,
+    so a result does not depend on how many ran beside it. report(fraction,
+    message) in job k reaches on_progress(k, fraction, message), and the job's
+    log records from "core" are logged here again. A job's LineaError is
+    raised here as itself; any other failure, or a job that dies without an
+    answer, as a ReconstructionError.
+    """
+    ctx = multiprocessing.get_context("spawn")
+    out: list = [None] * len(args_list)
+    todo = iter(enumerate(args_list))
+    running: dict = {}  # the parent's end of each job's pipe -> (k, process)
+    try:
+        while True:
+            while len(running) < max(threads, 1) and (item := next(todo, None)) is not None:
+                mine, theirs = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_job, args=(theirs, fn, item[1]), daemon=True, name=f"linea-job-{item[0]}")
+                with _single_threaded_children():
+                    proc.start()
+                theirs.close()
+                running[mine] = (item[0], proc)
+            if not running:
+                return out
+            for conn in wait_for_messages(list(running), timeout=0.1):
+                k, proc = running[conn]
+                try:
+                    msg = conn.recv()
+                except EOFError:
+                    proc.join(1.0)
+                    raise ReconstructionError(f"a worker process ended without an answer (exit code {proc.exitcode})")
+                if msg[0] == "progress" and on_progress is not None:
+                    on_progress(k, msg[1], msg[2])
+                elif msg[0] == "log":
+                    logging.getLogger(msg[1]).log(msg[2], msg[3])
+                elif msg[0] == "done":
+                    out[k] = msg[1]
+                    del running[conn]
+                    conn.close()
+                    proc.join()
+                elif msg[0] == "error":
+                    raise msg[1] if msg[1] is not None else ReconstructionError(f"a worker process failed:\n{msg[2]}")
+            _check_cancel(cancel)
+    finally:
+        for conn, (_, proc) in running.items():  # cancelled, or failed: nothing of theirs is kept
+            proc.terminate()
+            proc.join(1.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+            conn.close()

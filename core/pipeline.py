@@ -15,6 +15,7 @@ import shutil
 import sqlite3
 import time
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -682,6 +683,14 @@ def _input_summary(made: dict) -> dict:
                         + f", {i.tracks.n_tracks:,} tracks; calibration: {i.calibration_source}"}
 
 
+def _window_models(kind: str, path: Path, source: str, options: PipelineOptions, graph: ViewGraph,
+                   report) -> list[Model]:
+    """One calibration window through the uncalibrated pipeline (in a process of its own: it pickles)."""
+    window = Inputs(kind, path, graph, build_tracks(graph), source)
+    step = lambda stage, f, msg="": report((STAGES.index(stage) + f) / len(STAGES), msg)  # noqa: E731
+    return run(path, options, step, inputs=window).models
+
+
 def _calibrate(r: _Run, made: dict) -> dict:
     """A long uncalibrated input self-calibrated on windows and made calibrated (`windowed_calibration`)."""
     inputs = made["inputs"].uncalibrated()  # a rerun from this stage starts from the input as read
@@ -690,15 +699,12 @@ def _calibrate(r: _Run, made: dict) -> dict:
     # the windows run VC with the other defaults (BA, which is what fixes f) and the run's seed, so the K they
     # give does not hinge on the run's other settings and a change to those reuses it. VC, not auto: a
     # straight window is one line, where auto picks R4, and R4's one chain of triplets registered 28 of a
-    # window's 60 cameras on the 150-camera scale scene (VC: all 60)
+    # window's 60 cameras on the 150-camera scale scene (VC: all 60). They run as many at once as the front
+    # end's processes, whose number changes no result
     o = PipelineOptions(method="vc", intrinsics=Intrinsics("none"), frontend=r.options.frontend, seed=r.options.seed)
-
-    def reconstruct(graph: ViewGraph, say) -> list[Model]:
-        window = Inputs(inputs.kind, inputs.path, graph, build_tracks(graph), inputs.calibration_source)
-        step = None if say is None else (lambda stage, f, msg="": say((STAGES.index(stage) + f) / len(STAGES), msg))
-        return run(inputs.path, o, step, r.cancel, inputs=window).models
-
-    K, info = calibrate_on_windows(inputs.graph, reconstruct, for_stage(r.progress, "calibration"))
+    reconstruct = partial(_window_models, inputs.kind, inputs.path, inputs.calibration_source, o)
+    K, info = calibrate_on_windows(inputs.graph, reconstruct, r.options.frontend.threads,
+                                   for_stage(r.progress, "calibration"), r.cancel)
     info["calibration_source"] = inputs.calibration_source
     source = (f"self-calibrated on {info['windows_used']} of {len(info['windows'])} windows of {info['window_size']} "
               f"images: focal {info['focal_px']:.1f} px (std {100 * info['focal_std_rel']:.1f} %), refined in "

@@ -29,6 +29,7 @@ import numpy as np
 from .errors import ReconstructionError
 from .graph.windows import calibration_windows
 from .io.calibration import K_from_focal
+from .parallel import run_in_processes
 from .refine.selfcalib import SelfCalibOptions
 from .viewgraph import ViewGraph
 
@@ -135,36 +136,47 @@ def _window_result(images: list[str], models, size: np.ndarray) -> WindowResult:
     return r
 
 
-def calibrate_on_windows(graph: ViewGraph, reconstruct: Callable, progress=None) -> tuple[np.ndarray, dict]:
+def _window_job(reconstruct: Callable, graph: ViewGraph, names: list[str], report) -> WindowResult:
+    """One window in its own process: its reconstruction, reduced to what the combination needs."""
+    try:
+        models = reconstruct(graph, report)
+    except ReconstructionError as e:  # one window that fails is reported, not the end of the run
+        return WindowResult(names, 0, error=str(e))
+    return _window_result(names, models, graph.sizes[0])
+
+
+def calibrate_on_windows(graph: ViewGraph, reconstruct: Callable, threads: int = 1, progress=None,
+                         cancel=None) -> tuple[np.ndarray, dict]:
     """K (n, 3, 3) for every image from the self-calibration of windows of `graph`, and what the windows gave
     (for the report: the combined focal length, its std, the principal point, and each window's result).
 
-    reconstruct(window_graph, progress) -> models: the uncalibrated pipeline on one window (a subgraph),
-    which also honours a cancel; progress(fraction, message) reports over all windows.
+    reconstruct(window_graph, report) -> models: the uncalibrated pipeline on one window (a subgraph), with
+    report(fraction, message) its progress; it must pickle (a module-level function, or a partial of one),
+    since each window runs in a process of its own, `threads` at once (`parallel.run_in_processes`: the
+    windows are independent, and Cancel stops them at once). progress(fraction, message) reports over all
+    windows.
     """
     windows = calibration_windows(graph, WINDOW_SIZE, min(MAX_WINDOWS, max(1, graph.n_images // WINDOW_SIZE)))
     if not windows:
         raise ReconstructionError(f"no connected group of {WINDOW_SIZE} images to self-calibrate on")
-    results = []
-    for k, images in enumerate(windows):
-        names = [graph.names[i] for i in images]
-        what = f"window {k + 1} of {len(windows)} ({names[0]} .. {names[-1]})"
-        say = None if progress is None else (lambda f, msg="", k=k, what=what:
-                                             progress((k + f) / len(windows), f"{what}: {msg}" if msg else what))
-        if say is not None:
-            say(0.0)
-        try:
-            models = reconstruct(graph.subgraph(images), say)
-        except ReconstructionError as e:  # one window that fails is reported, not the end of the run
-            log.warning("self-calibration, %s: %s", what, e)
-            results.append(WindowResult(names, 0, error=str(e)))
-            continue
-        r = _window_result(names, models, graph.sizes[0])
-        results.append(r)
+    names = [[graph.names[i] for i in images] for images in windows]
+    what = [f"window {k + 1} of {len(windows)} ({w[0]} .. {w[-1]})" for k, w in enumerate(names)]
+    done = np.zeros(len(windows))
+
+    def on_progress(k: int, fraction: float, message: str) -> None:
+        done[k] = fraction
+        if progress is not None:
+            progress(float(done.mean()), f"{what[k]}: {message}" if message else what[k])
+
+    if progress is not None:
+        progress(0.0, f"{len(windows)} windows of {WINDOW_SIZE} images, {min(max(threads, 1), len(windows))} at a time")
+    jobs = [(reconstruct, graph.subgraph(images), w) for images, w in zip(windows, names)]
+    results = run_in_processes(_window_job, jobs, threads, cancel, on_progress)
+    for w, r in zip(what, results):
         if r.error is not None:
-            log.warning("self-calibration, %s: left out, it %s", what, r.error)
+            log.warning("self-calibration, %s: left out, it %s", w, r.error if r.registered else f"failed: {r.error}")
         else:
-            log.info("self-calibration, %s: %d cameras, focal %.1f px (std %.3g)", what, r.registered, r.focal_px,
+            log.info("self-calibration, %s: %d cameras, focal %.1f px (std %.3g)", w, r.registered, r.focal_px,
                      r.focal_std_rel)
     focal, offset, std, used = combine(results)
     K = K_from_focal(focal, graph.sizes)  # the principal point at the centre, then the windows' offset from it

@@ -1,9 +1,15 @@
-"""The process pool: results in input order, progress, and cancellation between items."""
+"""The process pool: results in input order, progress, and cancellation between items; long jobs in processes
+of their own, stopped at once."""
+
+import logging
+import multiprocessing
+import os
+import time
 
 import pytest
 
-from core.errors import Cancelled
-from core.parallel import parallel_map
+from core.errors import Cancelled, ReconstructionError
+from core.parallel import parallel_map, run_in_processes
 
 
 def test_pool_keeps_order_and_reports_progress():
@@ -34,3 +40,54 @@ def test_synthetic_measurement_does_not_depend_on_threads():
     assert len(one.pairs) > 20 and np.array_equal(one.pairs, two.pairs)
     assert np.array_equal(one.E, two.E) and np.array_equal(one.F, two.F)
     assert all(np.array_equal(a, b) for a, b in zip(one.inliers, two.inliers))
+
+
+def _square_and_say_so(k, report):
+    logging.getLogger("core.test_job").warning("job %d at work", k)
+    report(0.5, f"half of job {k}")
+    return k * k
+
+
+def _fail(how, report):
+    if how == "linea":
+        raise ReconstructionError("no model in this window")
+    if how == "die":
+        os._exit(3)
+    raise ValueError("a bug")
+
+
+def _sleep(seconds, report):
+    report(0.0, "asleep")
+    time.sleep(seconds)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_jobs_in_processes_keep_order_and_forward_progress_and_logs(threads, caplog):
+    seen = []
+    with caplog.at_level(logging.INFO, logger="core"):
+        out = run_in_processes(_square_and_say_so, [(k,) for k in range(4)], threads,
+                               on_progress=lambda k, f, m: seen.append((k, f, m)))
+    assert out == [0, 1, 4, 9]
+    assert sorted(seen) == [(k, 0.5, f"half of job {k}") for k in range(4)]
+    assert sorted(r.getMessage() for r in caplog.records if r.name == "core.test_job") == [
+        f"job {k} at work" for k in range(4)]
+
+
+def test_a_job_that_fails_or_dies_is_an_error_here():
+    with pytest.raises(ReconstructionError, match="no model in this window"):
+        run_in_processes(_fail, [("linea",)])
+    with pytest.raises(ReconstructionError, match="(?s)failed.*ValueError: a bug"):
+        run_in_processes(_fail, [("bug",)])
+    with pytest.raises(ReconstructionError, match="without an answer"):
+        run_in_processes(_fail, [("die",)])
+    assert not multiprocessing.active_children()
+
+
+def test_cancel_terminates_running_jobs_at_once():
+    started = []
+    t0 = time.perf_counter()
+    with pytest.raises(Cancelled):
+        run_in_processes(_sleep, [(60,), (60,), (60,)], threads=2, cancel=lambda: len(started) == 2,
+                         on_progress=lambda k, f, m: started.append(k))
+    assert time.perf_counter() - t0 < 20 and sorted(started) == [0, 1]  # the third never started
+    assert not multiprocessing.active_children()

@@ -1,5 +1,8 @@
 """A long uncalibrated input: self-calibrated on windows, then reconstructed calibrated."""
 
+import json
+from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -68,8 +71,14 @@ def test_a_long_uncalibrated_sequence_is_calibrated_on_windows_and_recovered_exa
     scene = make_scene(SceneOptions(layout="mixed", n_cameras=30, n_points=2400, seed=2))  # principal point centred
     graph = measure(scene, MeasureOptions(calibrated=False, exact=True, seed=2))
     inputs = pipeline.Inputs("tracks", Path("synthetic"), graph, build_tracks(graph), "none")
-    r = pipeline.run(inputs.path, pipeline.PipelineOptions(method="vc"), inputs=inputs)
+    two = pipeline.PipelineOptions(method="vc", frontend=replace(pipeline.PipelineOptions().frontend, threads=2))
+    r = pipeline.run(inputs.path, two, inputs=inputs)  # the two windows side by side
     info = r.inputs.graph.info["windowed_calibration"]
+    # one after the other: the same windows to the last bit (each runs in a process of its own either way)
+    o = pipeline.PipelineOptions(method="vc", intrinsics=pipeline.Intrinsics("none"), frontend=two.frontend)
+    K, one = wc.calibrate_on_windows(graph, partial(pipeline._window_models, "tracks", inputs.path, "none", o), 1)
+    same = {k: v for k, v in info.items() if k != "calibration_source"}
+    assert json.dumps(one) == json.dumps(same) and np.array_equal(K, r.inputs.graph.K)  # json: NaN is NaN
     assert r.calibrated and r.inputs.windowed and r.inputs.tracks is inputs.tracks and len(info["windows"]) == 2
     back = r.inputs.uncalibrated()  # what a rerun from the calibration stage starts from
     assert not back.graph.calibrated and back.calibration_source == "none" and not back.windowed
@@ -92,3 +101,24 @@ def test_a_short_or_calibrated_input_is_not_windowed(small_windows):
     assert wc.needs_windows(g) and not wc.needs_windows(g.subgraph(np.arange(24)))
     g.sizes[0] = [640, 480]  # images of two sizes: no one K to carry from a window to the rest
     assert not wc.needs_windows(g)
+
+
+def test_cancel_stops_the_windows_while_they_run(small_windows):
+    import multiprocessing
+    import time
+
+    from core.errors import Cancelled
+
+    scene = make_scene(SceneOptions(layout="mixed", n_cameras=30, n_points=2400, seed=2))
+    graph = measure(scene, MeasureOptions(calibrated=False, exact=True, seed=2))
+    inputs = pipeline.Inputs("tracks", Path("synthetic"), graph, build_tracks(graph), "none")
+    inside = []  # set once a window reports from inside its own run
+
+    def progress(stage, fraction, message=""):
+        if stage == "calibration" and fraction > 0:
+            inside.append(time.perf_counter())
+
+    with pytest.raises(Cancelled):
+        pipeline.run(inputs.path, pipeline.PipelineOptions(method="vc"), progress, cancel=lambda: bool(inside),
+                     inputs=inputs)
+    assert time.perf_counter() - inside[0] < 5 and not multiprocessing.active_children()

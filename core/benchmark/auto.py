@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 from ..pipeline import Inputs, PipelineOptions
@@ -53,7 +54,9 @@ def run(windows, seeds, calibrated: bool, ba: bool, threads: int, glomap: bool =
             scene, inputs = _window_input(window, seed, calibrated, threads)
             pick, why = choose_method(inputs.graph, seed=seed)
             wanted = {m for m in linea_methods if m != "auto"} | ({pick} if "auto" in linea_methods else set())
-            runs = {m: linea_on_graph(inputs, PipelineOptions(seed=seed, method=m), (scene.R, scene.C), refine=ba)
+            # the threads also run an uncalibrated window's calibration windows, as --threads does
+            options = PipelineOptions(seed=seed, frontend=replace(PipelineOptions().frontend, threads=threads))
+            runs = {m: linea_on_graph(inputs, replace(options, method=m), (scene.R, scene.C), refine=ba)
                     for m in METHODS[1:] if m in wanted}
             if "auto" in linea_methods:
                 runs["auto"] = dict(runs[pick])  # auto runs its pick with the same options: the same run
@@ -126,7 +129,8 @@ def add_parser(sub):
     p.add_argument("--ba-from-truth", action="store_true",
                    help="also a row of Linea's BA started from the true cameras (calibrated, with --ba): how far the "
                         "observations themselves pin the cameras down")
-    p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="worker processes for the scenes' RANSAC")
+    p.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="worker processes for the scenes' RANSAC and "
+                   "the calibration windows")
     p.add_argument("--out", default="benchmark-auto", help="folder for results.json")
     p.set_defaults(func=main)
 

@@ -159,7 +159,8 @@ def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1, calibr
                                           max_pairs_per_image=8, threads=threads))
     graph = pipeline.screen_baselines(graph)  # as load_input does: the trajectory may stand still
     inputs = Inputs("synthetic", Path("."), graph, build_tracks(graph), "ground-truth K" if calibrated else "none")
-    options = PipelineOptions(seed=seed, method=method)
+    # the threads run an uncalibrated scene's calibration windows too, as the command line's --threads does
+    options = PipelineOptions(seed=seed, method=method, frontend=replace(PipelineOptions().frontend, threads=threads))
     label = "tracks" if calibrated else "tracks, uncalibrated"
     t0 = time.perf_counter()
     with StageMonitor() as mon:
