@@ -17,6 +17,7 @@ import logging
 import multiprocessing
 import os
 import signal
+import threading
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from multiprocessing.connection import wait as wait_for_messages
@@ -128,8 +129,8 @@ class _SendLog(logging.Handler):
             self.conn.send(("log", record.name, record.levelno, record.getMessage()))
 
 
-def _job(conn, fn, args) -> None:
-    """Child side of run_in_processes: fn(*args, report), and what it says, over `conn`."""
+def _job(conn, inbox) -> None:
+    """Child side of run_in_processes: fn(*args, report) from `inbox`, and what it says, over `conn`."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent hears Ctrl-C and terminates its jobs
     core_log = logging.getLogger("core")
     core_log.setLevel(logging.INFO)
@@ -138,6 +139,8 @@ def _job(conn, fn, args) -> None:
         import pycolmap  # noqa: F401  (glog's crash handler, installed on import, would print a trace...)
 
         signal.signal(signal.SIGTERM, signal.SIG_DFL)  # ...when the parent terminates this job
+        fn, args = inbox.recv()
+        inbox.close()
         result = fn(*args, lambda fraction, message="": conn.send(("progress", float(fraction), message)))
         conn.send(("done", result))
     except BaseException as e:
@@ -150,19 +153,30 @@ def _job(conn, fn, args) -> None:
         conn.close()
 
 
+def _send(conn, payload) -> None:
+    """The job's function and arguments, sent from a thread of their own: a large model takes a while, and a
+    job terminated before it read them has closed the pipe, which is no error."""
+    with contextlib.suppress(BrokenPipeError, OSError):
+        conn.send(payload)
+    conn.close()
+
+
 def run_in_processes(fn, args_list: list[tuple], threads: int = 1, cancel: CancelFlag | None = None,
-                     on_progress: Callable[[int, float, str], None] | None = None) -> list:
+                     on_progress: Callable[[int, float, str], None] | None = None,
+                     what: str = "a worker process") -> list:
     """[fn(*args, report) for args in args_list], each call in a spawned process of its own, `threads` at once.
 
-    For jobs of minutes (a window's whole reconstruction), where parallel_map's
-    cancel between items would come too late: `cancel()` is polled every 0.1 s
+    For jobs of minutes (a window's whole reconstruction, a bundle
+    adjustment), where parallel_map's cancel between items would come too
+    late: `cancel()` is polled every 0.1 s, from the start (the arguments go
+    to the child from a thread, so a large one does not hold the poll up),
     and terminates the running jobs (Cancelled), as does an error in one of
-    them. Every job runs in a child, whatever `threads`, with one BLAS thread,
-    so a result does not depend on how many ran beside it. report(fraction,
-    message) in job k reaches on_progress(k, fraction, message), and the job's
-    log records from "core" are logged here again. A job's LineaError is
-    raised here as itself; any other failure, or a job that dies without an
-    answer, as a ReconstructionError.
+    them. Every job runs in a child, whatever `threads`, with one BLAS
+    thread, so a result does not depend on how many ran beside it.
+    report(fraction, message) in job k reaches on_progress(k, fraction,
+    message), and the job's log records from "core" are logged here again.
+    A job's LineaError is raised here as itself; any other failure, or a job
+    that dies without an answer, as a ReconstructionError that names `what`.
     """
     ctx = multiprocessing.get_context("spawn")
     out: list = [None] * len(args_list)
@@ -172,10 +186,13 @@ def run_in_processes(fn, args_list: list[tuple], threads: int = 1, cancel: Cance
         while True:
             while len(running) < max(threads, 1) and (item := next(todo, None)) is not None:
                 mine, theirs = ctx.Pipe(duplex=False)
-                proc = ctx.Process(target=_job, args=(theirs, fn, item[1]), daemon=True, name=f"linea-job-{item[0]}")
+                inbox, outbox = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_job, args=(theirs, inbox), daemon=True, name=f"linea-job-{item[0]}")
                 with _single_threaded_children():
                     proc.start()
                 theirs.close()
+                inbox.close()
+                threading.Thread(target=_send, args=(outbox, (fn, item[1])), daemon=True).start()
                 running[mine] = (item[0], proc)
             if not running:
                 return out
@@ -185,7 +202,7 @@ def run_in_processes(fn, args_list: list[tuple], threads: int = 1, cancel: Cance
                     msg = conn.recv()
                 except EOFError:
                     proc.join(1.0)
-                    raise ReconstructionError(f"a worker process ended without an answer (exit code {proc.exitcode})")
+                    raise ReconstructionError(f"{what} ended without an answer (exit code {proc.exitcode})")
                 if msg[0] == "progress" and on_progress is not None:
                     on_progress(k, msg[1], msg[2])
                 elif msg[0] == "log":
@@ -196,7 +213,7 @@ def run_in_processes(fn, args_list: list[tuple], threads: int = 1, cancel: Cance
                     conn.close()
                     proc.join()
                 elif msg[0] == "error":
-                    raise msg[1] if msg[1] is not None else ReconstructionError(f"a worker process failed:\n{msg[2]}")
+                    raise msg[1] if msg[1] is not None else ReconstructionError(f"{what} failed:\n{msg[2]}")
             _check_cancel(cancel)
     finally:
         for conn, (_, proc) in running.items():  # cancelled, or failed: nothing of theirs is kept

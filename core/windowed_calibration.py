@@ -171,7 +171,7 @@ def calibrate_on_windows(graph: ViewGraph, reconstruct: Callable, threads: int =
     if progress is not None:
         progress(0.0, f"{len(windows)} windows of {WINDOW_SIZE} images, {min(max(threads, 1), len(windows))} at a time")
     jobs = [(reconstruct, graph.subgraph(images), w) for images, w in zip(windows, names)]
-    results = run_in_processes(_window_job, jobs, threads, cancel, on_progress)
+    results = run_in_processes(_window_job, jobs, threads, cancel, on_progress, what="a calibration window")
     for w, r in zip(what, results):
         if r.error is not None:
             log.warning("self-calibration, %s: left out, it %s", w, r.error if r.registered else f"failed: {r.error}")

@@ -76,7 +76,7 @@ def test_jobs_in_processes_keep_order_and_forward_progress_and_logs(threads, cap
 def test_a_job_that_fails_or_dies_is_an_error_here():
     with pytest.raises(ReconstructionError, match="no model in this window"):
         run_in_processes(_fail, [("linea",)])
-    with pytest.raises(ReconstructionError, match="(?s)failed.*ValueError: a bug"):
+    with pytest.raises(ReconstructionError, match="(?s)a worker process failed.*ValueError: a bug"):
         run_in_processes(_fail, [("bug",)])
     with pytest.raises(ReconstructionError, match="without an answer"):
         run_in_processes(_fail, [("die",)])
