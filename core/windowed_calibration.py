@@ -79,10 +79,11 @@ def needs_windows(graph: ViewGraph) -> bool:
             and len(np.unique(graph.sizes, axis=0)) == 1)
 
 
-def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
-    order = np.argsort(values, kind="stable")
-    c = np.cumsum(weights[order])
-    return float(values[order][np.searchsorted(c, 0.5 * c[-1])])
+def _middle(f: np.ndarray, std: np.ndarray) -> float:
+    """The median window's focal length, one vote per window (of an even count, the surer of the middle two)."""
+    order = np.lexsort((std, f))  # by focal length, ties by std
+    lower, upper = order[(len(f) - 1) // 2], order[len(f) // 2]
+    return float(f[lower] if std[lower] <= std[upper] else f[upper])
 
 
 def combine(windows: list[WindowResult]) -> tuple[float, np.ndarray, float, np.ndarray]:
@@ -90,10 +91,13 @@ def combine(windows: list[WindowResult]) -> tuple[float, np.ndarray, float, np.n
     count) over the windows that made a model. Raises ReconstructionError when none did.
 
     Each window's focal length is an estimate with its own std (the profile's curvature; FOCAL_STD_UNPROFILED
-    where there was none): those within GATE_SIGMAS of their weighted median are averaged with weights
-    1 / std^2, the maximum-likelihood combination of independent estimates. The median alone would throw
-    the other windows' information away: on a straight stretch of KITTI two windows at +3.8 % (std 2.5 %)
-    and -1.2 % (std 1.3 %) average to -0.1 %.
+    where there was none): those within GATE_SIGMAS of their stds from the median window are averaged with
+    weights 1 / std^2, the maximum-likelihood combination of independent estimates. The median alone would
+    throw the other windows' information away: on a straight stretch of KITTI two windows at +3.8 % (std
+    2.5 %) and -1.2 % (std 1.3 %) average to -0.1 %. The median itself gives each window one vote, not its
+    weight: a window's std is its own claim, and a broken window can be sure of itself. On the 1000-camera
+    scale scene one window, 16 of whose 60 cameras were left out, claimed 0.1 % at +9 %; by weight it was
+    the median, and it left out the three windows at -0.3 %, +1.1 % and +1.5 %.
     """
     made = np.array([w.error is None and np.isfinite(w.focal_px) and w.focal_px > 0
                      and bool(np.all(np.isfinite(w.principal_point))) for w in windows], bool)
@@ -106,10 +110,8 @@ def combine(windows: list[WindowResult]) -> tuple[float, np.ndarray, float, np.n
     std = np.maximum([w.focal_std_rel if np.isfinite(w.focal_std_rel) else FOCAL_STD_UNPROFILED for w in windows],
                      FOCAL_STD_FLOOR)
     weight = np.where(made, 1.0 / std ** 2, 0.0)
-    middle = _weighted_median(f[made], weight[made])
-    used = made & (np.abs(f / middle - 1.0) <= GATE_SIGMAS * std)
-    if not used.any():
-        used = made & (f == middle)
+    middle = _middle(f[made], std[made])
+    used = made & (np.abs(f / middle - 1.0) <= GATE_SIGMAS * std)  # the median window among them
     w = weight[used]  # a failed window's focal length may be NaN: only the used ones enter the sums
     focal = float(w @ f[used] / w.sum())
     centre = w @ pp[used] / w.sum()

@@ -33,6 +33,18 @@ def test_windows_are_averaged_by_their_stds_and_a_window_far_off_its_own_std_is_
     assert focal == pytest.approx(702.5) and used.tolist() == [True, False, True, False]
 
 
+def test_one_window_sure_of_a_wrong_focal_length_does_not_outvote_the_others():
+    """The windows of the 1000-camera scale scene (truth 707.09 px): the first, a broken reconstruction that
+    left 16 of its cameras out, claimed a std of 0.1 % at 772 px and was the median by weight."""
+    focal, _, _, used = wc.combine([window(772.06, 0.00097), window(835.90), window(717.73), window(705.03),
+                                    window(714.92)])
+    assert used.tolist() == [False, False, True, True, True]
+    assert focal == pytest.approx((717.73 + 705.03 + 714.92) / 3)
+    # of two, the surer one is the median; the other counts when it lies within its own stds of it
+    focal, _, _, used = wc.combine([window(700.0, 0.01), window(800.0, 0.02)])
+    assert focal == 700.0 and used.tolist() == [True, False]
+
+
 def test_no_window_without_a_std_counts_for_more_than_the_floor_allows():
     focal, *_ = wc.combine([window(700.0, 1e-9), window(720.0)])  # 1e-9 is floored, nan is unprofiled
     a, b = 1 / wc.FOCAL_STD_FLOOR ** 2, 1 / wc.FOCAL_STD_UNPROFILED ** 2
