@@ -29,8 +29,19 @@ from .progress import StepProgress
 CancelFlag = Callable[[], bool]
 
 
+# workers run below the parent's priority: on a machine with as many workers as cores, the GUI thread and
+# its software renderer would otherwise wait for a core behind them (a 0.42 s stall during features, 2 cores)
+WORKER_NICENESS = 5
+
+
+def _lower_priority() -> None:
+    with contextlib.suppress(OSError):
+        os.nice(WORKER_NICENESS)
+
+
 def init_worker() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _lower_priority()
     import cv2
 
     cv2.setNumThreads(1)
@@ -132,6 +143,7 @@ class _SendLog(logging.Handler):
 def _job(conn, inbox) -> None:
     """Child side of run_in_processes: fn(*args, report) from `inbox`, and what it says, over `conn`."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent hears Ctrl-C and terminates its jobs
+    _lower_priority()
     core_log = logging.getLogger("core")
     core_log.setLevel(logging.INFO)
     core_log.addHandler(_SendLog(conn))

@@ -106,14 +106,15 @@ def test_the_shown_match_is_the_one_vc_chose_or_would_choose(mixed):
 
 
 def test_the_app_uses_only_core_s_public_face():
-    """Issue 17: app/ imports the pipeline, the option and method types, the errors, the records and I/O."""
+    """Issue 17: app/ imports the pipeline, the option and method types, the errors, the records and I/O, and the
+    runner of long jobs in a child process (the GUI's bundle adjustment)."""
     import ast
     from pathlib import Path
 
     whole = {"core", "core.pipeline", "core.methods", "core.errors", "core.progress", "core.explain", "core.cli",
              "core.io", "core.io.archive", "core.io.output"}
     options_only = {"core.frontend.run": {"FrontendOptions"}, "core.graph.cover": {"CoverOptions"},
-                    "core.solver": {"SolverOptions", "VIRTUAL_CAMERAS"}}
+                    "core.solver": {"SolverOptions", "VIRTUAL_CAMERAS"}, "core.parallel": {"run_in_processes"}}
     wrong = []
     for f in (Path(__file__).resolve().parents[1] / "app").rglob("*.py"):
         for node in ast.walk(ast.parse(f.read_text())):
