@@ -34,14 +34,15 @@ CancelFlag = Callable[[], bool]
 WORKER_NICENESS = 5
 
 
-def _lower_priority() -> None:
+def _as_worker() -> None:
+    """A child's first step: Ctrl-C is the parent's to handle (it cancels or terminates), and a lower priority."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     with contextlib.suppress(OSError):
         os.nice(WORKER_NICENESS)
 
 
 def init_worker() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _lower_priority()
+    _as_worker()
     import cv2
 
     cv2.setNumThreads(1)
@@ -142,8 +143,7 @@ class _SendLog(logging.Handler):
 
 def _job(conn, inbox) -> None:
     """Child side of run_in_processes: fn(*args, report) from `inbox`, and what it says, over `conn`."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent hears Ctrl-C and terminates its jobs
-    _lower_priority()
+    _as_worker()
     core_log = logging.getLogger("core")
     core_log.setLevel(logging.INFO)
     core_log.addHandler(_SendLog(conn))

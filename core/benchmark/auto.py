@@ -16,6 +16,7 @@ import tempfile
 from dataclasses import replace
 from pathlib import Path
 
+from ..frontend.run import FrontendOptions
 from ..pipeline import Inputs, PipelineOptions
 from .common import linea_on_graph, markdown_table, median, peer_row, write_json
 
@@ -55,7 +56,7 @@ def run(windows, seeds, calibrated: bool, ba: bool, threads: int, glomap: bool =
             pick, why = choose_method(inputs.graph, seed=seed)
             wanted = {m for m in linea_methods if m != "auto"} | ({pick} if "auto" in linea_methods else set())
             # the threads also run an uncalibrated window's calibration windows, as --threads does
-            options = PipelineOptions(seed=seed, frontend=replace(PipelineOptions().frontend, threads=threads))
+            options = PipelineOptions(seed=seed, frontend=FrontendOptions(threads=threads))
             runs = {m: linea_on_graph(inputs, replace(options, method=m), (scene.R, scene.C), refine=ba)
                     for m in METHODS[1:] if m in wanted}
             if "auto" in linea_methods:

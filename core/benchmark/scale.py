@@ -17,13 +17,13 @@ import os
 import tempfile
 import threading
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import ReconstructionError
 from ..evaluate import pose_errors
+from ..frontend.run import FrontendOptions
 from ..pipeline import STAGES, Inputs, Intrinsics, PipelineOptions
 from .averaging import straightest_window
 from .common import markdown_table, plot, write_json
@@ -141,7 +141,7 @@ def run_images(n: int, seed: int, threads: int, workdir: Path) -> dict:
     images, K_file = render_folder(scene, workdir)
     render_s = time.perf_counter() - t
     options = PipelineOptions(intrinsics=Intrinsics("file", file=str(K_file)), seed=seed,
-                              frontend=replace(PipelineOptions().frontend, threads=threads))
+                              frontend=FrontendOptions(threads=threads))
     with StageMonitor() as mon:
         result = pipeline.run(images, options, cache=workdir / "database.db", on_stage=mon.on_stage)
     return _row("image folder", n, result.timings, mon.peak, result.models[0], scene,
@@ -160,7 +160,7 @@ def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1, calibr
     graph = pipeline.screen_baselines(graph)  # as load_input does: the trajectory may stand still
     inputs = Inputs("synthetic", Path("."), graph, build_tracks(graph), "ground-truth K" if calibrated else "none")
     # the threads run an uncalibrated scene's calibration windows too, as the command line's --threads does
-    options = PipelineOptions(seed=seed, method=method, frontend=replace(PipelineOptions().frontend, threads=threads))
+    options = PipelineOptions(seed=seed, method=method, frontend=FrontendOptions(threads=threads))
     label = "tracks" if calibrated else "tracks, uncalibrated"
     t0 = time.perf_counter()
     with StageMonitor() as mon:
