@@ -706,9 +706,11 @@ def _calibrate(r: _Run, made: dict) -> dict:
     K, info = calibrate_on_windows(inputs.graph, reconstruct, r.options.frontend.threads,
                                    for_stage(r.progress, "calibration"), r.cancel)
     info["calibration_source"] = inputs.calibration_source
+    (cx, cy), (sx, sy) = K[0, :2, 2], info["principal_point_spread_px"]
     source = (f"self-calibrated on {info['windows_used']} of {len(info['windows'])} windows of {info['window_size']} "
               f"images: focal {info['focal_px']:.1f} px (std {100 * info['focal_std_rel']:.1f} %), refined in "
-              "bundle adjustment")
+              f"bundle adjustment; principal point ({cx:.1f}, {cy:.1f}) px, held"
+              + (f" (the windows' std {sx:.1f} / {sy:.1f} px)" if np.isfinite(sx) else ""))
     return {"inputs": replace(inputs, graph=with_intrinsics(inputs.graph, K, info), calibration_source=source,
                               focal_prior=True, windowed=True)}
 

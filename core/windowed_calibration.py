@@ -118,6 +118,18 @@ def combine(windows: list[WindowResult]) -> tuple[float, np.ndarray, float, np.n
     return focal, centre, float(1.0 / np.sqrt(w.sum())), used
 
 
+def principal_point_spread(windows: list[WindowResult], used: np.ndarray) -> list[float]:
+    """The std (px, in x and in y) of the used windows' principal points, NaN with fewer than two.
+
+    Why the report gives it: bundle adjustment holds the principal point, since a sequence's images pin it
+    down poorly, and a few pixels of it bend a long trajectory (4 px cost 0.30 m on 150 KITTI-like frames
+    at the same reprojection error; README, "Scale and memory"). How far the windows disagree is the one
+    measure of that error the run has.
+    """
+    pp = np.array([w.principal_point for w in windows], float)[used]
+    return np.std(pp, axis=0, ddof=1).tolist() if len(pp) > 1 else [float("nan")] * 2
+
+
 def _window_result(images: list[str], models, size: np.ndarray) -> WindowResult:
     """The largest model's focal length, principal point offset and focal std; an error when it fails the
     checks of MIN_REGISTERED and MAX_PRINCIPAL_OFFSET, or its focal profile has no minimum (a critical
@@ -150,7 +162,8 @@ def _window_job(reconstruct: Callable, graph: ViewGraph, names: list[str], repor
 def calibrate_on_windows(graph: ViewGraph, reconstruct: Callable, threads: int = 1, progress=None,
                          cancel=None) -> tuple[np.ndarray, dict]:
     """K (n, 3, 3) for every image from the self-calibration of windows of `graph`, and what the windows gave
-    (for the report: the combined focal length, its std, the principal point, and each window's result).
+    (for the report: the combined focal length, its std, the principal point and its spread over the windows,
+    and each window's result).
 
     reconstruct(window_graph, report) -> models: the uncalibrated pipeline on one window (a subgraph), with
     report(fraction, message) its progress; it must pickle (a module-level function, or a partial of one),
@@ -184,7 +197,7 @@ def calibrate_on_windows(graph: ViewGraph, reconstruct: Callable, threads: int =
     K = K_from_focal(focal, graph.sizes)  # the principal point at the centre, then the windows' offset from it
     K[:, :2, 2] += offset
     return K, {"focal_px": focal, "principal_point_offset_px": offset.tolist(), "focal_std_rel": std,
-               "window_size": WINDOW_SIZE, "windows": [w.as_dict() for w in results],
+               "principal_point_spread_px": principal_point_spread(results, used), "window_size": WINDOW_SIZE, "windows": [w.as_dict() for w in results],
                "windows_used": int(used.sum())}
 
 

@@ -51,6 +51,15 @@ def test_no_window_without_a_std_counts_for_more_than_the_floor_allows():
     assert focal == pytest.approx((700 * a + 720 * b) / (a + b))
 
 
+def test_the_report_gives_how_far_the_used_windows_principal_points_disagree():
+    windows = [window(700.0, 0.01, pp=(4.0, -2.0)), window(702.0, 0.01, pp=(0.0, 2.0)),
+               window(980.0, 0.01, pp=(90.0, 90.0)), window(float("nan"), error="registered 2 of its 60 images")]
+    *_, used = wc.combine(windows)
+    assert used.tolist() == [True, True, False, False]
+    assert wc.principal_point_spread(windows, used) == pytest.approx([np.sqrt(8.0), np.sqrt(8.0)])
+    assert np.isnan(wc.principal_point_spread(windows, np.array([True, False, False, False]))).all()
+
+
 def test_every_window_failed_is_a_clear_error():
     with pytest.raises(ReconstructionError, match="every window.*--focal"):
         wc.combine([window(1.0, error="registered 2 of its 60 images")])
@@ -98,6 +107,8 @@ def test_a_long_uncalibrated_sequence_is_calibrated_on_windows_and_recovered_exa
     assert all(w["images"] == 12 and w["registered"] == 12 and w["error"] is None for w in info["windows"])
     assert info["focal_px"] == pytest.approx(scene.K[0, 0, 0], rel=1e-6)
     assert "self-calibrated on 2 of 2 windows of 12 images" in r.report()["calibration_source"]
+    assert "principal point" in r.report()["calibration_source"]
+    assert np.all(np.abs(info["principal_point_spread_px"]) < 1e-6)  # exact windows agree
     m = r.models[0]
     assert m.n_registered == 30
     assert np.median(m.K[:, 0, 0]) == pytest.approx(scene.K[0, 0, 0], rel=1e-6)
