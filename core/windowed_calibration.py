@@ -197,8 +197,8 @@ def calibrate_on_windows(graph: ViewGraph, reconstruct: Callable, threads: int =
     K = K_from_focal(focal, graph.sizes)  # the principal point at the centre, then the windows' offset from it
     K[:, :2, 2] += offset
     return K, {"focal_px": focal, "principal_point_offset_px": offset.tolist(), "focal_std_rel": std,
-               "principal_point_spread_px": principal_point_spread(results, used), "window_size": WINDOW_SIZE, "windows": [w.as_dict() for w in results],
-               "windows_used": int(used.sum())}
+               "principal_point_spread_px": principal_point_spread(results, used), "window_size": WINDOW_SIZE,
+               "windows": [w.as_dict() for w in results], "windows_used": int(used.sum())}
 
 
 def essential_from_fundamental(F: np.ndarray, Ki: np.ndarray, Kj: np.ndarray) -> np.ndarray:
