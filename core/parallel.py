@@ -124,9 +124,28 @@ def parallel_map(fn, args_list: list[tuple], threads: int = 1, progress: StepPro
         except BaseException:
             for fut in pending:
                 fut.cancel()
-            ex.shutdown(wait=False, cancel_futures=True)
+            _stop_workers(ex)
             raise
     return out
+
+
+def _stop_workers(ex: ProcessPoolExecutor) -> None:
+    """Shut the pool down and terminate its workers, so that its exit does not wait for the items they run.
+
+    Cancel must stop the work within seconds: an item (one image pair's matching) can take longer than
+    that on a loaded machine, where the workers also run at a lower priority. Their results are not
+    wanted. Python 3.14 has `terminate_workers`; before it, the pool's own table of processes, read
+    before `shutdown` clears it.
+    """
+    terminate = getattr(ex, "terminate_workers", None)
+    if terminate is not None:
+        terminate()
+        return
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    ex.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        with contextlib.suppress(Exception):
+            proc.terminate()
 
 
 class _SendLog(logging.Handler):

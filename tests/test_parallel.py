@@ -29,6 +29,18 @@ def test_cancel_stops_between_items(threads):
     assert 3 <= len(got) < 1000
 
 
+def test_cancel_does_not_wait_for_the_items_that_are_running():
+    """Cancel terminates the pool's workers: a long item in flight does not hold it up."""
+    t0 = time.perf_counter()
+    with pytest.raises(Cancelled):
+        parallel_map(time.sleep, [(60,)] * 4, threads=2, cancel=lambda: time.perf_counter() - t0 > 1.0)
+    assert time.perf_counter() - t0 < 15
+    deadline = time.perf_counter() + 5
+    while multiprocessing.active_children() and time.perf_counter() < deadline:
+        time.sleep(0.05)
+    assert not multiprocessing.active_children()
+
+
 def test_synthetic_measurement_does_not_depend_on_threads():
     """The scale benchmark measures its scenes in a pool; the graph must be the one a single process gives."""
     import numpy as np
