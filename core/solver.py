@@ -415,7 +415,8 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
     if triplet_shapes is not None and len(ids) >= 3 and t.n_tracks:
         # from the stitched centres, and from BATA rounds (for a stitched model far off): of those that
         # keep the triplets' shapes, the one whose tracks reproject best wins, the stitched model included
-        candidates = [(_fit(P, t, X), C[ids], P, t, X, "stitched")]
+        # (only the best so far is kept: at 2000 cameras each candidate's tracks take hundreds of MiB)
+        best = (_fit(P, t, X), C[ids], P, t, X, "stitched")
         all_tracks = tracks.restrict_images(registered, min_length=2)
         for from_bearings in (False, True):
             C_new = _centres_from_tracks(K, R, C, ids, t, X, from_bearings)
@@ -426,9 +427,12 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
             P_new = P.copy()
             P_new[ids] = projection_from_pose(K[ids], R[ids], C_new)
             t_new, X_new = _triangulated(P_new, all_tracks, registered, avg.N)
-            candidates.append((_fit(P_new, t_new, X_new), C_new, P_new, t_new, X_new,
-                               "bata rounds" if from_bearings else "tracks"))
-        _, C[ids], P, t, X, source = min(candidates, key=lambda c: c[0])
+            fit = _fit(P_new, t_new, X_new)
+            if fit < best[0]:
+                best = (fit, C_new, P_new, t_new, X_new, "bata rounds" if from_bearings else "tracks")
+            del t_new, X_new
+        del all_tracks
+        _, C[ids], P, t, X, source = best
     info = {"triplets_stitched": int(len(part.triplets)), "tree_depth": int(part.depth.max()) if len(part.depth) else 0,
             "cameras_from": source}
     if avg.virtual is not None:

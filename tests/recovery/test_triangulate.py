@@ -1,8 +1,9 @@
-"""Triangulation, reprojection errors and depths work on observations a bounded chunk at a time: the answer
+"""Triangulation, reprojection errors (the filters' and the Model's) and depths work on observations a bounded chunk at a time: the answer
 must not depend on the chunk's size (only the normal matrices' sums are regrouped, so up to rounding)."""
 
 import numpy as np
 
+from core.model import Model
 from core.recovery import triangulate as tri
 from core.refine.filtering import pixel_errors
 from core.synthetic import SceneOptions, make_scene
@@ -28,6 +29,10 @@ def test_chunked_observations_give_the_same_points_errors_and_depths(monkeypatch
     X = tri.to_euclidean(whole_X)
     Xh = np.c_[X, np.ones(len(X))]
     whole_err, whole_depth = pixel_errors(P, t, X), tri.depths(P, Xh, t.image, t.track)
+    model = Model([f"{k}.png" for k in range(scene.n_cameras)], np.tile([1226, 370], (scene.n_cameras, 1)),
+                  registered, P, np.nan_to_num(X), t)
+    whole_model_err = model.reprojection_errors()
+    assert len(whole_model_err) == registered[t.image].sum()
     assert len(t.track) > 1000 and len(t.track) < tri.CHUNK
 
     monkeypatch.setattr(tri, "CHUNK", 97)  # many chunks, one cut inside most tracks
@@ -35,6 +40,7 @@ def test_chunked_observations_give_the_same_points_errors_and_depths(monkeypatch
     np.testing.assert_array_equal(views_c, whole_views)
     np.testing.assert_allclose(tri.to_euclidean(X_c), X, rtol=0, atol=1e-9 * np.abs(X[np.isfinite(X)]).max())
     np.testing.assert_array_equal(pixel_errors(P, t, X), whole_err)
+    np.testing.assert_array_equal(model.reprojection_errors(), whole_model_err)
     np.testing.assert_allclose(tri.depths(P, Xh, t.image, t.track), whole_depth, rtol=1e-12, equal_nan=True)
     seen = registered[t.image]
     assert np.mean(whole_depth[seen] > 0) > 0.99 and np.all(np.isnan(whole_depth[~seen]))
