@@ -85,6 +85,13 @@ def test_ablation_runs_every_configuration(tmp_path):
     vc = {row["configuration"]: row for row in r["calibrated"]}
     assert vc["VC, refine none"]["runs"] == 1 and vc["VC, refine none"]["cameras_from"] == "stitched"
     assert "position_error" not in vc["VC, refine tracks"]  # --no-ba: no after-BA figures
+    # each configuration with virtual cameras against itself without them, on the same seeds
+    assert vc["VC, refine none"]["position_error_before_ba_lower_with_virtual"].endswith(", of 1")
+    assert "position_error_before_ba_lower_with_virtual" not in vc["VC, no virtual cameras, refine none"]
+    assert "position_error_before_ba_lower_with_virtual" not in vc["R4, refine none"]
+    uncal = {row["configuration"]: row for row in r["uncalibrated"]}
+    assert uncal["VC"]["reprojection_px_before_ba_lower_with_virtual"].endswith(", of 1")
+    assert vc["VC, refine tracks"]["position_error_before_ba_lower_with_virtual"] == "0 lower, 0 higher, of 1"
     assert (tmp_path / "ablation.png").stat().st_size > 1000
     assert "| line (synthetic) | VC, refine tracks |" in out
 

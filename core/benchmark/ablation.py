@@ -13,7 +13,9 @@ Inputs: the synthetic line / kitti / mixed scenes over several seeds
 (calibrated and uncalibrated), real KITTI sub-sequences (calibrated; SIFT
 matches computed once per sub-sequence) and track files (uncalibrated). Each
 configuration reports errors before and after BA, its time, and which step
-gave the cameras that were kept. Medians over seeds, with their spread.
+gave the cameras that were kept. Medians over seeds, with their spread, and for
+each configuration with virtual cameras, on how many runs they lowered or raised
+the error against the same configuration without them.
 """
 
 from __future__ import annotations
@@ -100,6 +102,7 @@ def _summarise(name: str, runs: list[dict[str, dict]], paper: dict | None = None
         sources = [r.get("cameras_from") for r in rs if r.get("cameras_from")]
         if sources:
             row["cameras_from"] = max(set(sources), key=sources.count)
+        row.update(_against_no_virtual_cameras(label, runs))
         if paper is not None and label == "VC, refine none":  # the paper's numbers are its chain's, nothing else's
             row["paper_before_ba"] = paper.get("vc")
         elif paper is not None and label == "R4, refine none":
@@ -108,13 +111,41 @@ def _summarise(name: str, runs: list[dict[str, dict]], paper: dict | None = None
     return rows
 
 
+PAIRED = ("position_error_before_ba", "reprojection_px_before_ba", "position_error")
+TIE = 1e-3  # relative
+
+
+def _against_no_virtual_cameras(label: str, runs: list[dict[str, dict]]) -> dict:
+    """For a configuration with virtual cameras: on how many runs (seeds, sub-sequences) its error is lower,
+    and on how many higher, than that of the same configuration without them, per metric. A median and a
+    spread over seeds hide the pairing that the seeds give: the same input, with and without. Errors within
+    TIE of each other count as neither (the track re-solve lands both on the same centres to 1e-6)."""
+    with_virtual = (label == "VC" or label.startswith("VC, ")) and "no virtual cameras" not in label
+    if not with_virtual:
+        return {}
+    twin = "VC, no virtual cameras" + label[2:]
+    out = {}
+    for k in PAIRED:
+        pairs = [(r[label].get(k, np.nan), r[twin].get(k, np.nan)) for r in runs if twin in r]
+        pairs = [(a, b) for a, b in pairs if np.isfinite(a) and np.isfinite(b)]
+        if pairs:
+            lower = sum(a < b - TIE * max(a, b) for a, b in pairs)
+            higher = sum(b < a - TIE * max(a, b) for a, b in pairs)
+            out[f"{k}_lower_with_virtual"] = f"{lower} lower, {higher} higher, of {len(pairs)}"
+    return out
+
+
 COLUMNS_CAL = [("input", "input", 0), ("configuration", "configuration", 0), ("registered_fraction", "registered", 2),
                ("position_error_before_ba", "pos. before BA (m)", 4), ("before_ba_spread", "spread", 4),
+               ("position_error_before_ba_lower_with_virtual", "lower with virtual cameras", 0),
                ("paper_before_ba", "paper (before BA)", 2), ("position_error", "pos. after BA (m)", 4),
                ("cameras_from", "cameras from", 0), ("seconds_before_ba", "time before BA (s)", 2),
                ("seconds", "time (s)", 2), ("failed", "failed", 0)]
 COLUMNS_UNCAL = [("input", "input", 0), ("configuration", "configuration", 0), ("registered_fraction", "registered", 2),
-                 ("reprojection_px_before_ba", "reproj. before BA (px)", 3), ("reprojection_px", "reproj. after BA (px)", 3),
+                 ("reprojection_px_before_ba", "reproj. before BA (px)", 3),
+                 ("reprojection_px_before_ba_lower_with_virtual", "lower with virtual cameras", 0),
+                 ("reprojection_px", "reproj. after BA (px)", 3), ("position_error", "pos. after BA (m)", 4),
+                 ("position_error_lower_with_virtual", "lower with virtual cameras, after BA", 0),
                  ("seconds_before_ba", "time before BA (s)", 2), ("seconds", "time (s)", 2), ("failed", "failed", 0)]
 
 
