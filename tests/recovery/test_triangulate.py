@@ -1,5 +1,6 @@
-"""Triangulation, reprojection errors (the filters' and the Model's) and depths work on observations a bounded chunk at a time: the answer
-must not depend on the chunk's size (only the normal matrices' sums are regrouped, so up to rounding)."""
+"""Triangulation, reprojection errors (the filters' and the Model's) and depths work on observations a bounded
+chunk at a time: the answer must not depend on the chunk's size (only the normal matrices' sums are regrouped,
+so up to rounding)."""
 
 import numpy as np
 
