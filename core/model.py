@@ -41,22 +41,13 @@ class Model:
         return int(np.count_nonzero(self.registered))
 
     def reprojection_errors(self) -> np.ndarray:
-        """Pixel distance of every observation (of a registered image) from its reprojection.
-
-        In chunks of observations: gathered for all of them at once, each observation's camera and point
-        take 128 bytes, 1.2 GiB for the 9.7 million of the 2000-camera benchmark scene. At 1000 cameras the
-        recovery stage's peak was in this call."""
-        from .recovery.triangulate import in_chunks
+        """Pixel distance of every observation (of a registered image) from its reprojection."""
+        from .recovery.triangulate import reprojection_distances
 
         t = self.tracks
-        obs = np.flatnonzero(self.registered[t.image])
+        m = self.registered[t.image]
         Xh = np.concatenate([self.points, np.ones((len(self.points), 1))], axis=1)
-
-        def part(s: slice) -> np.ndarray:
-            k = obs[s]
-            x = np.einsum("kij,kj->ki", self.P[t.image[k]], Xh[t.track[k]])
-            return np.linalg.norm(x[:, :2] / x[:, 2:] - t.xy[k], axis=1)
-        return in_chunks(part, len(obs))
+        return reprojection_distances(self.P, Xh, t.image[m], t.track[m], t.xy[m])
 
     def mean_reprojection_error(self) -> float:
         e = self.reprojection_errors()

@@ -77,6 +77,17 @@ def depths(P: np.ndarray, Xh: np.ndarray, image: np.ndarray, track: np.ndarray) 
     return in_chunks(part, len(image))
 
 
+def reprojection_distances(P: np.ndarray, Xh: np.ndarray, image: np.ndarray, track: np.ndarray,
+                           xy: np.ndarray) -> np.ndarray:
+    """Pixel distance of each observation from its point's projection (P in pixels, Xh homogeneous points),
+    in chunks: gathered for all observations at once, each one's camera and point take 128 bytes, 1.2 GiB
+    for the 9.7 million of the 2000-camera benchmark scene (at 1000 cameras the recovery stage's peak)."""
+    def part(s: slice) -> np.ndarray:
+        x = np.einsum("kij,kj->ki", P[image[s]], Xh[track[s]])
+        return np.linalg.norm(x[:, :2] / x[:, 2:] - xy[s], axis=1)
+    return in_chunks(part, len(image))
+
+
 def in_chunks(f, n: int) -> np.ndarray:
     """`f(s)` over consecutive slices s of range(n), CHUNK long, joined: per-observation work in bounded memory."""
     return np.concatenate([f(slice(lo, lo + CHUNK)) for lo in range(0, n, CHUNK)]) if n else f(slice(0, 0))

@@ -19,7 +19,7 @@ from ..geometry import normalised_points, rotation_angle_deg, through_lens, unit
 from ..model import Model
 from ..poses import relative_poses
 from ..recovery.stitch import group_median
-from ..recovery.triangulate import depths, in_chunks, to_euclidean, triangulate
+from ..recovery.triangulate import depths, reprojection_distances, to_euclidean, triangulate
 from ..tracks import Tracks
 from ..viewgraph import ViewGraph, pair_correspondences
 
@@ -30,14 +30,9 @@ def observation_errors(model: Model, X: np.ndarray) -> np.ndarray:
 
 def pixel_errors(P: np.ndarray, t, X: np.ndarray) -> np.ndarray:
     """Reprojection error of every observation of `t` (inf where it cannot be projected)."""
-    Xh = np.c_[X, np.ones(len(X))]
-
-    def part(s: slice) -> np.ndarray:
-        x = np.einsum("kij,kj->ki", P[t.image[s]], Xh[t.track[s]])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            e = np.linalg.norm(x[:, :2] / x[:, 2:] - t.xy[s], axis=1)
-        return np.where(np.isfinite(e), e, np.inf)
-    return in_chunks(part, len(t.track))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e = reprojection_distances(P, np.c_[X, np.ones(len(X))], t.image, t.track, t.xy)
+    return np.where(np.isfinite(e), e, np.inf)
 
 
 def pinhole_pixels(t: Tracks, K: np.ndarray | None, radial: np.ndarray | None) -> np.ndarray:
