@@ -151,10 +151,10 @@ class Result:
     """A finished run: every stage's output, kept for the report, the export and the GUI."""
 
     inputs: Inputs
-    method: str
-    decision: dict
-    cover: TripletCover
-    averaged: Averaged
+    method: str | None  # None for the stages a run stopped before (`run`'s stop_after)
+    decision: dict | None
+    cover: TripletCover | None
+    averaged: Averaged | None
     models_before_ba: list[Model]
     models: list[Model]
     timings: dict
@@ -838,8 +838,9 @@ def run(path: str | Path, options: PipelineOptions = PipelineOptions(), progress
         for s, line in summary.items():
             log.info("%s: %s", s.replace("_", " "), line)
     timings["total"] = time.perf_counter() - t_start if first == 0 else sum(timings.get(s, 0.0) for s in STAGES)
+    made.setdefault("models_before_ba", [])  # stopped before recovery: no models yet
     made.setdefault("models", made["models_before_ba"])
-    return Result(made["inputs"], made["method"], made["decision"], made["cover"], made["averaged"],
+    return Result(made["inputs"], made.get("method"), made.get("decision"), made.get("cover"), made.get("averaged"),
                   made["models_before_ba"], made["models"], timings, options, made["notes"])
 
 

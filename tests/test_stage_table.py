@@ -47,3 +47,9 @@ def test_stages_report_in_table_order_and_a_rerun_reuses_the_unchanged_ones(inpu
 def test_a_run_can_stop_before_refinement(inputs):
     r = pipeline.run(inputs.path, pipeline.PipelineOptions(), inputs=inputs, stop_after="recovery")
     assert r.models is r.models_before_ba and "bundle_adjustment" not in r.timings
+
+
+def test_a_run_can_stop_after_the_cover(inputs):
+    r = pipeline.run(inputs.path, pipeline.PipelineOptions(), inputs=inputs, stop_after="cover")
+    assert r.cover is not None and r.cover.kept.any() and r.method in ("vc", "r4")
+    assert r.averaged is None and r.models == [] and "averaging" not in r.timings
