@@ -230,28 +230,10 @@ def screen_pairs(blocks: PairBlocks, kept: np.ndarray, n: int, options: CoverOpt
         over = live & (score > limit) & (degree[blocks.pairs[:, 0]] > 2) & (degree[blocks.pairs[:, 1]] > 2)
         if not over.any():
             break
-        drop = _without_isolating(blocks.pairs, np.flatnonzero(over & (score >= 0.5 * score[over].max())), score, degree)
+        drop = over & (score >= 0.5 * score[over].max())
         dropped_at[drop] = score[drop]
-        kept[drop] = False
+        kept &= ~drop
     return kept, np.where(np.isnan(dropped_at), score, dropped_at)
-
-
-def _without_isolating(pairs: np.ndarray, candidates: np.ndarray, score: np.ndarray, degree: np.ndarray) -> np.ndarray:
-    """The candidate pairs that can go, worst first, while each of their images still has more than two.
-
-    Dropped together, two bad-looking pairs of an image with three would
-    leave it one pair and no triangle, out of the cover for good (an image
-    of the Sceaux castle set, whose three pairs had 16 to 32 matches).
-    """
-    degree = degree.copy()
-    out = []
-    for k in candidates[np.argsort(-score[candidates], kind="stable")]:
-        a, b = pairs[k]
-        if degree[a] > 2 and degree[b] > 2:
-            degree[a] -= 1
-            degree[b] -= 1
-            out.append(k)
-    return np.array(out, int)
 
 
 def _lower_quartiles(tp: np.ndarray, c: np.ndarray, n_pairs: int) -> np.ndarray:

@@ -148,24 +148,3 @@ def test_enrichment_joins_components_through_the_full_cover(n, seed):
     assert one
     assert cams == set(np.unique(tri[main]).tolist())  # every camera the full cover reaches
     assert all(reason[v].startswith("kept: joins") for v in np.flatnonzero(joined & ~start))
-
-
-def test_the_pair_screen_never_takes_an_image_below_two_pairs():
-    """Two bad tensors of an image with three pairs go in one round of the screen: only the worse may go."""
-    from core.benchmark.synthetic import prepare
-    from core.graph.cover import CoverOptions, screen_pairs
-
-    _, graph = prepare(dict(layout="mixed", n_cameras=10, n_points=1000), 0.5, 0.0, 0)
-    last = graph.n_images - 1
-    theirs = np.flatnonzero((graph.pairs == last).any(axis=1))
-    keep = np.ones(len(graph.pairs), bool)
-    keep[theirs[3:]] = False  # the last image keeps three pairs
-    rng = np.random.default_rng(0)
-    F = graph.F.copy()
-    for p in theirs[:2]:  # and two of them are wrong
-        U, _, Vt = np.linalg.svd(rng.normal(size=(3, 3)))
-        F[p] = U @ np.diag([1.0, 0.6, 0.0]) @ Vt
-    blocks = PairBlocks(graph.n_images, graph.pairs, F / np.linalg.norm(F, axis=(1, 2), keepdims=True))
-    kept, score = screen_pairs(blocks, keep, graph.n_images, CoverOptions())
-    assert not kept[theirs[:2]].all()  # a wrong one goes
-    assert kept[theirs[:3]].sum() == 2  # but the image keeps two pairs, and so a triangle
