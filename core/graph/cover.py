@@ -203,7 +203,12 @@ def screen_pairs(blocks: PairBlocks, kept: np.ndarray, n: int, options: CoverOpt
     worst first, and the scores are taken again over the triangles left, so
     that once the worst tensors are gone their neighbours' scores clear up.
     A pair over the limit is dropped only while its images keep more than
-    two pairs: their tensors are all such images have.
+    two pairs: their tensors are all such images have. The degrees are
+    those at the start of a round, so an image with three pairs can lose two
+    at once. That is kept on purpose: the Sceaux castle's last image lost its
+    pairs of 16 and 21 matches so, and keeping the better of them, as a guard
+    per drop would, placed that camera 14 degrees and 1.2 spacings from
+    where GLOMAP and Linea with COLMAP's SIFT put it (1.3 degrees apart).
     """
     from ..nview import triplet_realisability
 
