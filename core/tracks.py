@@ -58,12 +58,6 @@ class Tracks:
         """At most `max_views` observations per track, spread evenly along it (see `spread_views`)."""
         return self.observations(spread_views(self.track, max_views))
 
-    def visibility(self, n_images: int) -> np.ndarray:
-        """Dense (n_images, n_tracks) observation index, -1 where not seen."""
-        v = -np.ones((n_images, self.n_tracks), dtype=int)
-        v[self.image, self.track] = np.arange(len(self.track))
-        return v
-
 
 def spread_views(track: np.ndarray, max_views: int) -> np.ndarray:
     """Mask of at most `max_views` observations of each track: its first and last in the given order, and
