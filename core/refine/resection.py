@@ -70,10 +70,18 @@ def _global_ids(t: Tracks, tracks: Tracks) -> np.ndarray:
 
 def _camera_K(model: Model, j: int) -> np.ndarray:
     """Image j's K: its own from the input (a calibration, EXIF), else the model's median focal length at j's
-    image centre (a self-calibrated model knows the focal length of its registered images only)."""
+    image centre (a self-calibrated model knows the focal length of its registered images only).
+
+    Where the registered images share one K and j has their size, j takes that K: a model of one camera
+    stays one. With a K of its own, bundle adjustment would refine a focal length per image, and on the
+    temple ring four resected images set the focal lengths drifting apart (1450 to 2500 px; 1520 is right).
+    """
+    reg = model.registered
+    shared = reg.any() and np.allclose(model.K[reg], model.K[reg][0], rtol=1e-9, atol=1e-9)
+    if shared and np.all(model.sizes[j] == model.sizes[reg]):
+        return model.K[reg][0].copy()
     if "metric_upgrade" not in model.info and np.all(np.isfinite(model.K[j])):
         return model.K[j]
-    reg = model.registered
     f = float(np.median(0.5 * (model.K[reg, 0, 0] + model.K[reg, 1, 1])))
     w, h = model.sizes[j]
     return np.array([[f, 0, w / 2.0], [0, f, h / 2.0], [0, 0, 1.0]])

@@ -82,3 +82,19 @@ def test_refine_leaves_out_a_model_whose_cameras_all_joined_a_larger_one():
     # without resection both models stay
     out, _ = refine(models, PipelineOptions(bundle_adjustment=False, resection=False), inputs=inputs)
     assert [m.n_registered for m in out] == [7, 3]
+
+
+def test_a_resected_image_takes_the_model_s_shared_camera():
+    """A self-calibrated model of one camera stays one: otherwise BA refines a focal length per image."""
+    from core.refine.euclidean import shares_intrinsics
+
+    scene, graph, tracks = _scene()
+    registered = np.ones(scene.n_cameras, bool)
+    registered[2] = False
+    model = _true_model(scene, graph, tracks, registered)
+    K = model.K.copy()
+    K[:, 0, 2] += 1.5  # a self-calibrated principal point, off the image centre
+    model = replace(model, K=K, info={"metric_upgrade": {"focal_px": float(K[0, 0, 0])}})
+    grown, added = register_remaining(model, graph, tracks)
+    assert added == [2] and shares_intrinsics(grown)
+    assert np.array_equal(grown.K[2], K[0])
