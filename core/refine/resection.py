@@ -25,6 +25,7 @@ from ..tracks import Tracks
 from ..viewgraph import ViewGraph
 from ..model import Model
 from ..recovery.triangulate import to_euclidean, triangulate
+from .euclidean import shares_intrinsics
 from .filtering import clean, pinhole_pixels
 
 MIN_INLIERS = 30  # COLMAP's abs_pose_min_num_inliers
@@ -77,8 +78,7 @@ def _camera_K(model: Model, j: int) -> np.ndarray:
     temple ring four resected images set the focal lengths drifting apart (1450 to 2500 px; 1520 is right).
     """
     reg = model.registered
-    shared = reg.any() and np.allclose(model.K[reg], model.K[reg][0], rtol=1e-9, atol=1e-9)
-    if shared and np.all(model.sizes[j] == model.sizes[reg]):
+    if reg.any() and shares_intrinsics(model) and np.all(model.sizes[j] == model.sizes[reg]):
         return model.K[reg][0].copy()
     if "metric_upgrade" not in model.info and np.all(np.isfinite(model.K[j])):
         return model.K[j]
