@@ -202,6 +202,7 @@ class Result:
                         "mean_reprojection_error_px": m.mean_reprojection_error(),
                         "projective_ba_error_px": m.info.get("projective_ba", {}).get("mean_error_px"),
                         "cameras_from": m.info.get("cameras_from"),
+                        "resolve_shape_change": m.info.get("resolve_shape_change"),
                         "resected": [m.names[i] for i in m.info.get("resected", [])],
                         **_focal_info(m)}
                        for m in self.models],

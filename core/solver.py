@@ -412,6 +412,7 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
     t = tracks.restrict_images(registered, min_length=2)
     t, X = _triangulated(P, t, registered, avg.N)
     source = "stitched"  # which step gave the kept cameras: the stitched triplets, or a re-solve of their centres
+    shape_change = {}  # per re-solve: how far it changed the triplets' shapes (refused beyond SHAPE_FACTOR)
     if triplet_shapes is not None and len(ids) >= 3 and t.n_tracks:
         # from the stitched centres, and from BATA rounds (for a stitched model far off): of those that
         # keep the triplets' shapes, the one whose tracks reproject best wins, the stitched model included
@@ -422,8 +423,11 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
             C_new = _centres_from_tracks(K, R, C, ids, t, X, from_bearings)
             if C_new is None:
                 continue
-            if not avg.rank4 and not _keeps_triplet_shapes(*triplet_shapes, ids, C_new):
-                continue
+            if not avg.rank4:
+                change = triplet_shape_change(*triplet_shapes, ids, C_new)
+                shape_change["bata rounds" if from_bearings else "tracks"] = change
+                if not change <= SHAPE_FACTOR:
+                    continue
             P_new = P.copy()
             P_new[ids] = projection_from_pose(K[ids], R[ids], C_new)
             t_new, X_new = _triangulated(P_new, all_tracks, registered, avg.N)
@@ -434,7 +438,7 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
         del all_tracks
         _, C[ids], P, t, X, source = best
     info = {"triplets_stitched": int(len(part.triplets)), "tree_depth": int(part.depth.max()) if len(part.depth) else 0,
-            "cameras_from": source}
+            "cameras_from": source, "resolve_shape_change": shape_change}
     if avg.virtual is not None:
         virt = part.cameras[~real]
         if avg.calibrated:
@@ -450,8 +454,11 @@ def _model_from_part(graph: ViewGraph, tracks: Tracks, avg: Averaged, part: Stit
 SHAPE_FACTOR = 3.0
 
 
-def _keeps_triplet_shapes(triplets: np.ndarray, local_C: np.ndarray, ids: np.ndarray, C_new: np.ndarray) -> bool:
-    """Whether re-solved centres keep each camera's triplets' shapes, within a factor of 3.
+def triplet_shape_change(triplets: np.ndarray, local_C: np.ndarray, ids: np.ndarray, C_new: np.ndarray) -> float:
+    """How far re-solved centres change their triplets' shapes: the largest, over cameras, of a camera's
+    median triplet's change of a baseline ratio (a factor, 1 = unchanged; inf where none can be measured).
+
+    A re-solve is kept only within SHAPE_FACTOR.
 
     A triplet's shape (the ratios of its three baselines) is what its own
     recovery measures well, and no drift of scale along a chain changes it.
@@ -474,12 +481,12 @@ def _keeps_triplet_shapes(triplets: np.ndarray, local_C: np.ndarray, ids: np.nda
     new = np.linalg.norm(C_new[pos[:, a]] - C_new[pos[:, b]], axis=2)
     sound = np.all(old > 0, axis=1)
     if not sound.any() or not new.max() > 0:
-        return False
+        return float("inf")
     new = np.maximum(new, 1e-9 * new.max())  # two centres that now coincide: a billionfold change
     change = np.ptp(np.log(new[sound] / old[sound]), axis=1)
     cams = pos[sound].ravel()
     per_camera = group_median(cams, np.repeat(change, 3)[:, None], np.unique(cams))
-    return bool(np.all(per_camera <= np.log(SHAPE_FACTOR)))
+    return float(np.exp(np.max(per_camera)))
 
 
 def _positions_in(ids: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

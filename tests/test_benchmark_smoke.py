@@ -15,12 +15,13 @@ import pytest
 from tests.conftest import data_path
 
 
-def bench(*args):
+def bench(*args, expect: int = 0):
+    """stdout of `linea benchmark ARGS` (stderr where it should fail, with exit code `expect`)."""
     p = subprocess.run([sys.executable, "-m", "core.cli", "benchmark", *map(str, args)],
                        capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.returncode == expect, p.stderr[-3000:]
     assert "Traceback" not in p.stderr
-    return p.stdout
+    return p.stdout if expect == 0 else p.stderr
 
 
 def test_averaging(tmp_path):
@@ -173,12 +174,40 @@ def test_a_scale_scene_that_fails_is_a_row_with_where_it_failed(monkeypatch):
 def test_ba_from_the_true_cameras_stays_near_them():
     """The reference row of `linea benchmark auto --ba-from-truth`: BA started at the truth, on the input's
     tracks (0.5 px noise, 10 % outlier matches), ends within a small fraction of the 1.3 m spacing."""
-    from core.benchmark.auto import _window_input
+    from core.benchmark.auto import window_input
     from core.benchmark.common import ba_from_truth
     from core.pipeline import PipelineOptions
 
-    scene, inputs = _window_input("00:0:20", seed=0, calibrated=True, threads=1)
+    scene, inputs = window_input("00:0:20", seed=0, calibrated=True, threads=1)
     row = ba_from_truth(inputs, PipelineOptions(seed=0), (scene.R, scene.C))
     assert row["registered_fraction"] == 1.0
     assert row["position_error"] < 0.01 and row["rotation_error_deg"] < 0.05
     assert 0.4 < row["reprojection_px"] < 0.9  # the noise's level: neither exact nor off
+
+
+def test_defaults_sweeps_each_constant_on_data_that_did_not_choose_it(tmp_path):
+    """One setting changed at a time, against the defaults on the same input: the summary gives each
+    setting's ratio to the defaults, and the margin of the centre re-solves below the shape bound."""
+    data = data_path("gpsfm_tracks").parent
+    out = bench("defaults", "--windows", "07:275:10", "--tracks", "Corridor", "--data", data / "none",
+                "--seeds", 0, "--out", tmp_path, expect=1)
+    assert "track file not found" in out and "Corridor.mat" in out  # at once, before any run
+    data_dir = tmp_path / "data"
+    (data_dir / "gpsfm_tracks").mkdir(parents=True)
+    (data_dir / "gpsfm_tracks" / "Corridor.mat").symlink_to(data / "gpsfm_tracks" / "Corridor.mat")
+    out = bench("defaults", "--windows", "07:275:10", "--tracks", "Corridor", "--data", data_dir, "--seeds", 0,
+                "--out", tmp_path)
+    r = json.loads((tmp_path / "results.json").read_text())
+    cal = {x["setting"]: x for x in r["runs"] if x["kind"] == "calibrated"}
+    uncal = {x["setting"]: x for x in r["runs"] if x["kind"] == "uncalibrated"}
+    assert set(cal) == {"defaults", "data_weight = 0.003", "data_weight = 0.03", "tolerance = 0.0001",
+                        "tolerance = 1e-06", "n_trees_e = 2", "n_trees_e = 5", "max_error = 0.01", "max_error = 0.04"}
+    assert set(uncal) == set(cal) - {"n_trees_e = 2", "n_trees_e = 5"}  # an essential cover's trees: calibrated only
+    d = cal["defaults"]
+    assert d["default"]["position_error"] < 0.05 and "position_error" not in d["paper_chain"]  # its chain: no BA
+    assert d["paper_chain"]["cameras_from"] == "stitched" and d["default"]["cameras_from"] in ("tracks", "bata rounds")
+    assert 1.0 <= max(d["default"]["resolve_shape_change"].values()) < 3.0
+    assert uncal["defaults"]["default"]["reprojection_px_all"] < 1.0
+    tables = (tmp_path / "tables.md").read_text()
+    assert "| data_weight = 0.003 | 1 | 0 |" in tables and "kept (largest change" in tables
+    assert r["chosen_on"]["max_error"] == "House (track file)"

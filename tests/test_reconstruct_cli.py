@@ -66,6 +66,9 @@ def test_kitti_calibrated_registers_all_and_is_accurate(kitti_runs, method):
     assert pairs["tried"] == 45 and pairs["tried"] == pairs["verified"] + pairs["not_verified"]
     assert pairs["used"] == pairs["verified"] - pairs["no_baseline"] == report["n_pairs"]
     assert report["refine"] == "tracks" and report["models"][0]["cameras_from"] in ("stitched", "tracks", "bata rounds")
+    if method == "vc":  # both re-solves ran and were measured against the triplets' shapes (R4's are not)
+        assert set(report["models"][0]["resolve_shape_change"]) == {"tracks", "bata rounds"}
+        assert all(1.0 <= c < 3.0 for c in report["models"][0]["resolve_shape_change"].values())
     Rg, Cg = kitti_truth([c["name"] for c in cams])
     R = np.array([c["R"] for c in cams])
     after = pose_errors(R, np.array([c["center"] for c in cams]), np.ones(10, bool), Rg, Cg)
@@ -102,6 +105,7 @@ def test_the_papers_chain_alone_without_virtual_cameras(kitti_runs, tmp_path):
     assert report["refine"] == "none" and report["virtual_cameras_enabled"] is False
     assert report["triplets"]["virtual_cameras"] == 0 and report["n_registered"] == 10
     assert report["models"][0]["cameras_from"] == "stitched"  # nothing re-solved the stitched cameras
+    assert report["models"][0]["resolve_shape_change"] == {}
     default = json.loads((kitti_runs["vc"] / "report.json").read_text())  # calibrated, refine tracks: "auto" skips them
     assert default["virtual_cameras"] == "auto" and default["virtual_cameras_enabled"] is False
     assert default["triplets"]["virtual_cameras"] == 0

@@ -27,7 +27,7 @@ METHODS = ("auto", "vc", "r4")
 TRUTH_START = "BA from the true cameras"
 
 
-def _window_input(window: str, seed: int, calibrated: bool, threads: int):
+def window_input(window: str, seed: int, calibrated: bool, threads: int):
     from .. import pipeline
     from ..tracks import build_tracks
     from ..synthetic import MeasureOptions, SceneOptions, make_scene, measure
@@ -52,7 +52,7 @@ def run(windows, seeds, calibrated: bool, ba: bool, threads: int, glomap: bool =
     methods = tuple(linea_methods) + (("glomap",) if glomap else ()) + ((TRUTH_START,) if from_truth else ())
     for window in windows:
         for seed in seeds:
-            scene, inputs = _window_input(window, seed, calibrated, threads)
+            scene, inputs = window_input(window, seed, calibrated, threads)
             pick, why = choose_method(inputs.graph, seed=seed)
             wanted = {m for m in linea_methods if m != "auto"} | ({pick} if "auto" in linea_methods else set())
             # the threads also run an uncalibrated window's calibration windows, as --threads does

@@ -82,7 +82,7 @@ def linea_on_graph(inputs, options, truth=None, refine: bool = True, cache=None)
            "reprojection_px_before_ba": m0.mean_reprojection_error(),
            "triplets": int(r.cover.kept.sum()),
            "virtual_cameras": 0 if r.averaged.virtual is None else int(r.averaged.virtual.n),
-           "cameras_from": m0.info.get("cameras_from")}
+           "cameras_from": m0.info.get("cameras_from"), "resolve_shape_change": m0.info.get("resolve_shape_change")}
     if truth is not None and m0.metric:
         row["position_error_before_ba"] = pose_errors(m0.R, m0.C, m0.registered, *truth).mean_position
     if not refine:

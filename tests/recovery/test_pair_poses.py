@@ -1,10 +1,11 @@
 """Pair poses with a known rotation, and the check that keeps a centre re-solve from clumping cameras."""
 
 import numpy as np
+import pytest
 
 from core.geometry import rotation_about, rotation_angle_deg, skew
 from core.poses import relative_poses
-from core.solver import _keeps_triplet_shapes
+from core.solver import SHAPE_FACTOR, triplet_shape_change
 
 
 def _forward_pair(rng, k=200):
@@ -52,13 +53,13 @@ def test_clumped_centres_are_refused_and_drift_is_not():
     ids = np.arange(n)
     tri, local = _chain_triplets(C)
     drift = C * np.exp(np.linspace(0, 0.5, n))[:, None]  # the scale drifts by 65 % along the chain
-    assert _keeps_triplet_shapes(tri, local, ids, 7.0 * drift)
+    assert 1.0 < triplet_shape_change(tri, local, ids, 7.0 * drift) < 1.1  # a drift keeps shapes
     clumped = C.copy()
     clumped[:10] = clumped[10] - 0.01 * (10 - np.arange(10))[:, None] * np.array([0, 0, 1.0])
-    assert not _keeps_triplet_shapes(tri, local, ids, clumped)
+    assert triplet_shape_change(tri, local, ids, clumped) > SHAPE_FACTOR
     onto_one_point = C.copy()
     onto_one_point[20:30] = C[25]
-    assert not _keeps_triplet_shapes(tri, local, ids, onto_one_point)
+    assert triplet_shape_change(tri, local, ids, onto_one_point) > SHAPE_FACTOR
 
 
 def test_the_true_centres_pass_with_each_triplet_in_its_own_frame():
@@ -67,6 +68,6 @@ def test_the_true_centres_pass_with_each_triplet_in_its_own_frame():
     n = 60
     C = np.c_[np.zeros(n), np.zeros(n), np.arange(n, dtype=float)]
     tri, local = _chain_triplets(C)
-    assert _keeps_triplet_shapes(tri, local, np.arange(n), C)
+    assert triplet_shape_change(tri, local, np.arange(n), C) == pytest.approx(1.0, abs=1e-12)
     # virtual nodes (ids not among the registered images) are left out of the check
-    assert _keeps_triplet_shapes(np.r_[tri, [[0, 1, 99]]], np.r_[local, local[:1]], np.arange(n), C)
+    assert triplet_shape_change(np.r_[tri, [[0, 1, 99]]], np.r_[local, local[:1]], np.arange(n), C) == pytest.approx(1.0, abs=1e-12)
