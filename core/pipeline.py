@@ -54,7 +54,7 @@ from .solver import (Averaged, SolverOptions, add_virtual_cameras, average_tenso
                      calibrated_path, choose_method, recover_models)
 from .tracks import Tracks, build_tracks
 from .viewgraph import ViewGraph
-from .windowed_calibration import calibrate_on_windows, needs_windows, with_intrinsics
+from .windowed_calibration import calibrate_on_windows, needs_windows, one_camera, with_intrinsics
 
 log = logging.getLogger(__name__)
 
@@ -126,7 +126,7 @@ class PipelineOptions:
 class Inputs:
     """What the input stage read: the viewing graph, tracks, and where things came from."""
 
-    kind: str  # images | database | tracks
+    kind: str  # images | database | tracks (| window: a calibration window; | synthetic: a benchmark's scene)
     path: Path
     graph: ViewGraph
     tracks: Tracks
@@ -684,35 +684,57 @@ def _input_summary(made: dict) -> dict:
                         + f", {i.tracks.n_tracks:,} tracks; calibration: {i.calibration_source}"}
 
 
-def _window_models(kind: str, path: Path, source: str, options: PipelineOptions, graph: ViewGraph,
-                   report) -> list[Model]:
-    """One calibration window through the uncalibrated pipeline (in a process of its own: it pickles)."""
-    window = Inputs(kind, path, graph, build_tracks(graph), source)
+def _window_models(path: Path, source: str, options: PipelineOptions, graph: ViewGraph, report) -> list[Model]:
+    """One calibration window through the uncalibrated pipeline (in a process of its own: it pickles). Its
+    input's kind is "window", which the calibration stage leaves as it is."""
+    window = Inputs("window", path, graph, build_tracks(graph), source)
     step = lambda stage, f, msg="": report((STAGES.index(stage) + f) / len(STAGES), msg)  # noqa: E731
     return run(path, options, step, inputs=window).models
 
 
 def _calibrate(r: _Run, made: dict) -> dict:
-    """A long uncalibrated input self-calibrated on windows and made calibrated (`windowed_calibration`)."""
+    """An uncalibrated input of one camera self-calibrated first and made calibrated (`windowed_calibration`).
+
+    A long input is calibrated on windows, whatever the method. A short image set (images or a database) is
+    so in one piece when `auto` runs it: its own uncalibrated run (with BA, which fixes f) gives K, and the calibrated pipeline
+    with that K as a prior gives the model, since it holds more of a hard set (README, "Self-calibrated,
+    then calibrated"). An explicit method keeps the paper's uncalibrated path, self-calibrated in BA; so does
+    a short input whose run fails the window checks (too few cameras, no focal length: a critical motion).
+    """
     inputs = made["inputs"].uncalibrated()  # a rerun from this stage starts from the input as read
-    if not needs_windows(inputs.graph):
+    g, o = inputs.graph, r.options
+    long = needs_windows(g)
+    short = not long and one_camera(g) and inputs.kind in ("images", "database") and o.method == AUTO
+    if not (long or short):
         return {"inputs": inputs}
     # the windows run VC with the other defaults (BA, which is what fixes f) and the run's seed, so the K they
     # give does not hinge on the run's other settings and a change to those reuses it. VC, not auto: a
     # straight window is one line, where auto picks R4, and R4's one chain of triplets registered 28 of a
-    # window's 60 cameras on the 150-camera scale scene (VC: all 60). They run as many at once as the front
-    # end's processes, whose number changes no result
-    o = PipelineOptions(method="vc", intrinsics=Intrinsics("none"), frontend=r.options.frontend, seed=r.options.seed)
-    reconstruct = partial(_window_models, inputs.kind, inputs.path, inputs.calibration_source, o)
-    K, info = calibrate_on_windows(inputs.graph, reconstruct, r.options.frontend.threads,
-                                   for_stage(r.progress, "calibration"), r.cancel)
+    # window's 60 cameras on the 150-camera scale scene (VC: all 60). A short input is the run itself, so it
+    # keeps auto. They run as many at once as the front end's processes, whose number changes no result
+    w = PipelineOptions(method="vc" if long else AUTO, intrinsics=Intrinsics("none"), frontend=o.frontend, seed=o.seed)
+    reconstruct = partial(_window_models, inputs.path, inputs.calibration_source, w)
+    try:
+        K, info = calibrate_on_windows(g, reconstruct, o.frontend.threads, for_stage(r.progress, "calibration"),
+                                       r.cancel)
+    except ReconstructionError as e:
+        if long:
+            raise
+        log.info("self-calibration of the whole input failed its checks (%s): it is reconstructed uncalibrated", e)
+        return {"inputs": inputs}
     info["calibration_source"] = inputs.calibration_source
     (cx, cy), (sx, sy) = K[0, :2, 2], info["principal_point_spread_px"]
-    source = (f"self-calibrated on {info['windows_used']} of {len(info['windows'])} windows of {info['window_size']} "
-              f"images: focal {info['focal_px']:.1f} px (std {100 * info['focal_std_rel']:.1f} %), refined in "
-              f"bundle adjustment; principal point ({cx:.1f}, {cy:.1f}) px, held"
-              + (f" (the windows' std {sx:.1f} / {sy:.1f} px)" if np.isfinite(sx) else ""))
-    return {"inputs": replace(inputs, graph=with_intrinsics(inputs.graph, K, info), calibration_source=source,
+    if long:
+        source = (f"self-calibrated on {info['windows_used']} of {len(info['windows'])} windows of "
+                  f"{info['window_size']} images: focal {info['focal_px']:.1f} px (std {100 * info['focal_std_rel']:.1f} %)")
+    else:
+        std = info["windows"][0]["focal_std_rel"]
+        source = (f"self-calibrated in one piece (its own uncalibrated run, {info['windows'][0]['registered']} of "
+                  f"{g.n_images} images registered): focal {info['focal_px']:.1f} px"
+                  + (f" (std {100 * std:.1f} %)" if np.isfinite(std) else ""))
+    source += (f", refined in bundle adjustment; principal point ({cx:.1f}, {cy:.1f}) px, held"
+               + (f" (the windows' std {sx:.1f} / {sy:.1f} px)" if np.isfinite(sx) else ""))
+    return {"inputs": replace(inputs, graph=with_intrinsics(g, K, info), calibration_source=source,
                               focal_prior=True, windowed=True)}
 
 
@@ -770,7 +792,7 @@ def _refine_summary(made: dict) -> dict:
 STAGE_TABLE = (
     Stage("input", ("features", "matching"), ("inputs",), _input_key,
           lambda r, made: {"inputs": load_input(r.path, r.options, r.progress, r.cancel, r.cache)}, _input_summary),
-    Stage("calibration", ("calibration",), ("inputs",), lambda p, o: o.seed,
+    Stage("calibration", ("calibration",), ("inputs",), lambda p, o: (o.seed, o.method == AUTO),
           _calibrate, _calibration_summary),
     Stage("cover", ("cover",), ("method", "decision", "cover"), _cover_key,
           _cover, _cover_summary),

@@ -1,4 +1,4 @@
-"""Self-calibration of a long uncalibrated input on a few windows of it, then the calibrated pipeline.
+"""Self-calibration of an uncalibrated input on a few windows of it, then the calibrated pipeline.
 
 Why: the metric upgrade of one projective reconstruction of hundreds of
 cameras does not hold (at 1000 frames of KITTI 06 the focal length came out
@@ -16,6 +16,10 @@ adjustment refines, as it refines an EXIF focal length.
 
 Only inputs whose images all have one size take this path (one camera: a
 video, a sequence): a shared K is what carries over from a window to the rest.
+A short input (LONG_INPUT images or fewer) is one window, all of it: the
+pipeline's `auto` self-calibrates an image set so, and then reconstructs it
+with that K, because the calibrated pipeline holds more of a hard set
+together (README, "Self-calibrated, then calibrated").
 """
 
 from __future__ import annotations
@@ -73,10 +77,14 @@ class WindowResult:
                 "error": self.error}
 
 
+def one_camera(graph: ViewGraph) -> bool:
+    """An uncalibrated input whose images all have one size: one K can serve them all."""
+    return not graph.calibrated and len(np.unique(graph.sizes, axis=0)) == 1
+
+
 def needs_windows(graph: ViewGraph) -> bool:
     """An uncalibrated input of one image size, too long to self-calibrate in one piece."""
-    return (not graph.calibrated and graph.n_images > LONG_INPUT
-            and len(np.unique(graph.sizes, axis=0)) == 1)
+    return one_camera(graph) and graph.n_images > LONG_INPUT
 
 
 def _middle(f: np.ndarray, std: np.ndarray) -> float:
@@ -171,7 +179,10 @@ def calibrate_on_windows(graph: ViewGraph, reconstruct: Callable, threads: int =
     windows are independent, and Cancel stops them at once). progress(fraction, message) reports over all
     windows.
     """
-    windows = calibration_windows(graph, WINDOW_SIZE, min(MAX_WINDOWS, max(1, graph.n_images // WINDOW_SIZE)))
+    if needs_windows(graph):
+        windows = calibration_windows(graph, WINDOW_SIZE, min(MAX_WINDOWS, max(1, graph.n_images // WINDOW_SIZE)))
+    else:  # a short input is one window: all of it
+        windows = [np.arange(graph.n_images)]
     if not windows:
         raise ReconstructionError(f"no connected group of {WINDOW_SIZE} images to self-calibrate on")
     names = [[graph.names[i] for i in images] for images in windows]
@@ -184,7 +195,8 @@ def calibrate_on_windows(graph: ViewGraph, reconstruct: Callable, threads: int =
             progress(float(done.mean()), f"{what[k]}: {message}" if message else what[k])
 
     if progress is not None:
-        progress(0.0, f"{len(windows)} windows of {WINDOW_SIZE} images, {min(max(threads, 1), len(windows))} at a time")
+        progress(0.0, f"{len(windows)} window{'s' * (len(windows) > 1)} of {max(len(w) for w in windows)} images, "
+                      f"{min(max(threads, 1), len(windows))} at a time")
     jobs = [(reconstruct, graph.subgraph(images), w) for images, w in zip(windows, names)]
     results = run_in_processes(_window_job, jobs, threads, cancel, on_progress, what="a calibration window")
     for w, r in zip(what, results):
@@ -197,7 +209,8 @@ def calibrate_on_windows(graph: ViewGraph, reconstruct: Callable, threads: int =
     K = K_from_focal(focal, graph.sizes)  # the principal point at the centre, then the windows' offset from it
     K[:, :2, 2] += offset
     return K, {"focal_px": focal, "principal_point_offset_px": offset.tolist(), "focal_std_rel": std,
-               "principal_point_spread_px": principal_point_spread(results, used), "window_size": WINDOW_SIZE,
+               "principal_point_spread_px": principal_point_spread(results, used),
+               "window_size": max(len(w) for w in windows),
                "windows": [w.as_dict() for w in results], "windows_used": int(used.sum())}
 
 

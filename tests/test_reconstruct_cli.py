@@ -233,7 +233,8 @@ def test_kitti_uncalibrated_self_calibrates(tmp_path, frames, focal_tol):
     assert run("reconstruct", folder, "--out", out, "--uncalibrated", "-q") == 0
     report = json.loads((out / "report.json").read_text())
     cams = json.loads((out / "cameras.json").read_text())
-    assert report["calibrated"] is False and report["n_registered"] == 10
+    assert report["calibrated"] is True and report["n_registered"] == 10  # self-calibrated, then calibrated
+    assert report["calibration_source"].startswith("self-calibrated in one piece")
     f = report["models"][0]["focal_px_median"]
     assert abs(f / 707.0912 - 1) < focal_tol
     assert_reprojection(report, 0.5)  # measured 0.20-0.21 px over the inliers

@@ -97,7 +97,7 @@ def test_a_long_uncalibrated_sequence_is_calibrated_on_windows_and_recovered_exa
     info = r.inputs.graph.info["windowed_calibration"]
     # one after the other: the same windows to the last bit (each runs in a process of its own either way)
     o = pipeline.PipelineOptions(method="vc", intrinsics=pipeline.Intrinsics("none"), frontend=two.frontend)
-    K, one = wc.calibrate_on_windows(graph, partial(pipeline._window_models, "tracks", inputs.path, "none", o), 1)
+    K, one = wc.calibrate_on_windows(graph, partial(pipeline._window_models, inputs.path, "none", o), 1)
     same = {k: v for k, v in info.items() if k != "calibration_source"}
     assert json.dumps(one) == json.dumps(same) and np.array_equal(K, r.inputs.graph.K)  # json: NaN is NaN
     assert r.calibrated and r.inputs.windowed and r.inputs.tracks is inputs.tracks and len(info["windows"]) == 2
@@ -145,3 +145,39 @@ def test_cancel_stops_the_windows_while_they_run(small_windows):
         pipeline.run(inputs.path, pipeline.PipelineOptions(method="vc"), progress, cancel=lambda: bool(inside),
                      inputs=inputs)
     assert time.perf_counter() - inside[0] < 5 and not multiprocessing.active_children()
+
+
+def test_a_short_image_set_under_auto_is_self_calibrated_in_one_piece_then_reconstructed_calibrated():
+    """Exact data: the set's own uncalibrated run gives f to 1e-6, and the calibrated run with it the cameras."""
+    scene = make_scene(SceneOptions(layout="mixed", n_cameras=12, n_points=1200, seed=2))  # principal point centred
+    graph = measure(scene, MeasureOptions(calibrated=False, exact=True, seed=2))
+    inputs = pipeline.Inputs("images", Path("synthetic"), graph, build_tracks(graph), "none")
+    r = pipeline.run(inputs.path, pipeline.PipelineOptions(), inputs=inputs)
+    info = r.inputs.graph.info["windowed_calibration"]
+    assert r.calibrated and r.inputs.windowed and [w["images"] for w in info["windows"]] == [12]
+    assert r.report()["calibration_source"].startswith("self-calibrated in one piece (its own uncalibrated run, "
+                                                       "12 of 12 images registered): focal")
+    assert info["focal_px"] == pytest.approx(scene.K[0, 0, 0], rel=1e-6)
+    m = r.models[0]
+    assert m.n_registered == 12 and np.median(m.K[:, 0, 0]) == pytest.approx(scene.K[0, 0, 0], rel=1e-6)
+    e = pose_errors(m.R, m.C, m.registered, scene.R, scene.C)
+    assert e.mean_position < 1e-6 * np.linalg.norm(np.ptp(scene.C, axis=0))
+    # an explicit method, and a track file, keep the paper's uncalibrated path (self-calibrated in BA)
+    for o, given in ((pipeline.PipelineOptions(method="vc"), inputs),
+                     (pipeline.PipelineOptions(), replace(inputs, kind="tracks"))):
+        kept = pipeline.run(inputs.path, o, inputs=given, stop_after="calibration").inputs
+        assert not kept.windowed and not kept.graph.calibrated
+
+
+def test_a_short_set_whose_own_run_fails_the_window_checks_stays_uncalibrated(monkeypatch):
+    """Where the first run gives no K to trust (too few cameras, no focal length: a critical motion; the
+    checks of `wc._window_result`), the set is reconstructed uncalibrated as before, not failed."""
+    def no_window(windows):
+        raise ReconstructionError("self-calibration failed on every window of the sequence: no focal length")
+
+    monkeypatch.setattr(wc, "combine", no_window)
+    scene = make_scene(SceneOptions(layout="mixed", n_cameras=10, n_points=1000, seed=2))
+    graph = measure(scene, MeasureOptions(calibrated=False, exact=True, seed=2))
+    inputs = pipeline.Inputs("images", Path("synthetic"), graph, build_tracks(graph), "none")
+    kept = pipeline.run(inputs.path, pipeline.PipelineOptions(), inputs=inputs, stop_after="calibration").inputs
+    assert not kept.windowed and not kept.graph.calibrated and kept.calibration_source == "none"

@@ -97,8 +97,10 @@ def test_first_stage_to_run(mixed):
     assert first_stage_to_run(r, path, path, replace(o, refine_focal="off")) == "refine"
     cov = replace(o.solver.cover, epipole_threshold=0.05)
     assert first_stage_to_run(r, path, path, replace(o, solver=replace(o.solver, cover=cov))) == "cover"
-    assert first_stage_to_run(r, path, path, replace(o, method="r4")) == "cover"
-    # the seed: from the calibration on, which self-calibrates a long uncalibrated input's windows with it
+    assert o.method == "vc" and first_stage_to_run(r, path, path, replace(o, method="r4")) == "cover"
+    assert first_stage_to_run(r, path, path, replace(o, method="auto")) == "calibration"  # see below
+    # the seed, and auto or not: from the calibration on, which self-calibrates a long uncalibrated input's
+    # windows with the seed, and a short image set in one piece when auto runs it
     assert first_stage_to_run(r, path, path, replace(o, seed=5)) == "calibration"
     assert first_stage_to_run(r, path, path, replace(o, bundle_adjustment=True)) == "refine"
 
