@@ -194,7 +194,7 @@ def _send(conn, payload) -> None:
 
 def run_in_processes(fn, args_list: list[tuple], threads: int = 1, cancel: CancelFlag | None = None,
                      on_progress: Callable[[int, float, str], None] | None = None,
-                     what: str = "a worker process") -> list:
+                     what: str = "a worker process", labels: list[str] | None = None) -> list:
     """[fn(*args, report) for args in args_list], each call in a spawned process of its own, `threads` at once.
 
     For jobs of minutes (a window's whole reconstruction, a bundle
@@ -205,7 +205,8 @@ def run_in_processes(fn, args_list: list[tuple], threads: int = 1, cancel: Cance
     them. Every job runs in a child, whatever `threads`, with one BLAS
     thread, so a result does not depend on how many ran beside it.
     report(fraction, message) in job k reaches on_progress(k, fraction,
-    message), and the job's log records from "core" are logged here again.
+    message), and the job's log records from "core" are logged here again (after `labels[k]: `, if given, so
+    that a job's warning is not read as the run's own).
     A job's LineaError is raised here as itself; any other failure, or a job
     that dies without an answer, as a ReconstructionError that names `what`.
     """
@@ -237,7 +238,7 @@ def run_in_processes(fn, args_list: list[tuple], threads: int = 1, cancel: Cance
                 if msg[0] == "progress" and on_progress is not None:
                     on_progress(k, msg[1], msg[2])
                 elif msg[0] == "log":
-                    logging.getLogger(msg[1]).log(msg[2], msg[3])
+                    logging.getLogger(msg[1]).log(msg[2], f"{labels[k]}: {msg[3]}" if labels else msg[3])
                 elif msg[0] == "done":
                     out[k] = msg[1]
                     del running[conn]

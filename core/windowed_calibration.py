@@ -198,7 +198,8 @@ def calibrate_on_windows(graph: ViewGraph, reconstruct: Callable, threads: int =
         progress(0.0, f"{len(windows)} window{'s' * (len(windows) > 1)} of {max(len(w) for w in windows)} images, "
                       f"{min(max(threads, 1), len(windows))} at a time")
     jobs = [(reconstruct, graph.subgraph(images), w) for images, w in zip(windows, names)]
-    results = run_in_processes(_window_job, jobs, threads, cancel, on_progress, what="a calibration window")
+    results = run_in_processes(_window_job, jobs, threads, cancel, on_progress, what="a calibration window",
+                               labels=[f"self-calibration, {w}" for w in what])
     for w, r in zip(what, results):
         if r.error is not None:
             log.warning("self-calibration, %s: left out, it %s", w, r.error if r.registered else f"failed: {r.error}")

@@ -83,6 +83,11 @@ def test_jobs_in_processes_keep_order_and_forward_progress_and_logs(threads, cap
     assert sorted(seen) == [(k, 0.5, f"half of job {k}") for k in range(4)]
     assert sorted(r.getMessage() for r in caplog.records if r.name == "core.test_job") == [
         f"job {k} at work" for k in range(4)]
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="core"):  # labelled: a job's warning is not the run's own
+        run_in_processes(_square_and_say_so, [(k,) for k in range(2)], threads, labels=["left", "right"])
+    assert sorted(r.getMessage() for r in caplog.records if r.name == "core.test_job") == [
+        "left: job 0 at work", "right: job 1 at work"]
 
 
 def test_a_job_that_fails_or_dies_is_an_error_here():
