@@ -65,7 +65,11 @@ def run(windows, seeds, calibrated: bool, ba: bool, threads: int, glomap: bool =
                 with tempfile.TemporaryDirectory() as tmp:
                     db = Path(tmp) / "matches.db"
                     write_database(inputs.graph, db)
-                    runs["glomap"] = peer_row(run_peer("glomap", db, None, inputs.graph.names, seed=seed),
+                    # the ground-truth K is a calibration, which Linea holds fixed: so does GLOMAP (issue 19);
+                    # a long window's global BA runs past the peers' default 600 s, so the bound grows with it
+                    runs["glomap"] = peer_row(run_peer("glomap", db, None, inputs.graph.names, seed=seed,
+                                                       refine_intrinsics=not calibrated,
+                                                       timeout_s=max(600.0, 3.0 * inputs.graph.n_images)),
                                               (scene.R, scene.C))
             if from_truth:
                 runs[TRUTH_START] = ba_from_truth(inputs, PipelineOptions(seed=seed), (scene.R, scene.C))
