@@ -696,10 +696,11 @@ def _calibrate(r: _Run, made: dict) -> dict:
     """An uncalibrated input of one camera self-calibrated first and made calibrated (`windowed_calibration`).
 
     A long input is calibrated on windows, whatever the method. A short image set (images or a database) is
-    so in one piece when `auto` runs it: its own uncalibrated run (with BA, which fixes f) gives K, and the calibrated pipeline
-    with that K as a prior gives the model, since it holds more of a hard set (README, "Self-calibrated,
-    then calibrated"). An explicit method keeps the paper's uncalibrated path, self-calibrated in BA; so does
-    a short input whose run fails the window checks (too few cameras, no focal length: a critical motion).
+    so in one piece when `auto` runs it: its own uncalibrated run (with BA, which fixes f) gives K, and the
+    calibrated pipeline with that K as a prior gives the model, since it holds more of a hard set (README,
+    "Self-calibrated, then calibrated"). An explicit method keeps the paper's uncalibrated path,
+    self-calibrated in BA; so does a short input whose run fails the window checks (too few cameras, no
+    focal length: a critical motion).
     """
     inputs = made["inputs"].uncalibrated()  # a rerun from this stage starts from the input as read
     g, o = inputs.graph, r.options
