@@ -472,7 +472,9 @@ def triplet_shape_change(triplets: np.ndarray, local_C: np.ndarray, ids: np.ndar
     stitched baselines). Not for R4 (the caller's choice): the shapes of
     its rank-4 triplets are not to be trusted (with the check, R4 on 45
     KITTI cameras stayed 3.0 m off instead of 5 mm, and on the mixed scene
-    5.5 m instead of 11 mm).
+    5.5 m instead of 11 mm). The bound of 3 was set on those KITTI 06 and 00 trajectories; on windows of
+    KITTI 00 and 07 and on Herz-Jesu (`linea benchmark defaults`, 3 seeds) the sound re-solves changed their
+    triplets' shapes by at most 1.044 (median 1.016), far inside it.
     """
     pos, placed = _positions_in(ids, triplets)  # virtual nodes are not in ids
     pos, local_C = pos[placed], local_C[placed]

@@ -51,6 +51,10 @@ class AveragingOptions:
     reference code's 0.001 gave equal or worse positions), residual
     balancing of the penalty (it halved the iterations of several runs), and
     a relative tolerance of 1e-5, below which positions stopped improving.
+    Checked again on data that chose nothing here (`linea benchmark defaults`: synthetic KITTI 00 and 07
+    windows, Herz-Jesu, six track files, three seeds): a factor of three either way moved no error of the
+    default pipeline after BA by more than 0.4 %; on the paper's chain alone lambda 0.03 was lower on 14 of
+    21 runs (median 6 %), but it raised the uncalibrated error after BA on 5 of 18 (Corridor 65 %).
     """
 
     data_weight: float = 0.01

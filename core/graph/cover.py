@@ -42,7 +42,9 @@ class CoverOptions:
 
     # Edge-disjoint spanning trees whose triangles are the candidates. On real KITTI frames
     # (06, 0-9 and 10-29) VC with 3 trees was as accurate after BA as with 5 or 8 and
-    # averaged 5-8x faster (fewer virtual cameras); F keeps the reference's 5.
+    # averaged 5-8x faster (fewer virtual cameras); F keeps the reference's 5. On data that did not choose it
+    # (`linea benchmark defaults`), 2 or 5 trees moved the default pipeline's error after BA by 0.6 % at most;
+    # the paper's chain alone was 2.2 times worse with 2 trees (median) and level with 5 (12 of 21 lower).
     n_trees_f: int = 5
     n_trees_e: int = 3
     epipole_threshold: float = 0.03  # collinear when the epipole ratio is below this
@@ -51,7 +53,9 @@ class CoverOptions:
     prune: str = "bad"  # none | bad (drop outlier triplets) | all (a minimal cover)
     # A triplet is an outlier when its error score (the relative change that makes it consistent)
     # exceeds bad_error_factor x the median score of the cover, and max_error absolutely: noisy
-    # but sound triplets score near the noise level (1-3 % on House), broken ones 10-20 %.
+    # but sound triplets score near the noise level (1-3 % on House, which chose it), broken ones 10-20 %.
+    # Halved or doubled, it moved no error after BA by more than 5.1 % on data that did not choose it
+    # (`linea benchmark defaults`).
     bad_error_factor: float = 3.0
     max_error: float = 0.02
     min_inliers: int = 15  # pairs with fewer verified matches take part in no triplet
