@@ -88,7 +88,9 @@ def _reconstruct_arguments(p):
     cal = p.add_mutually_exclusive_group()
     cal.add_argument("--calibration", help="KITTI calib.txt, 3x3 K.txt, or COLMAP cameras.txt/cameras.bin")
     cal.add_argument("--focal", type=float, help="focal length in pixels (principal point at the image centre)")
-    cal.add_argument("--uncalibrated", action="store_true", help="ignore any intrinsics: projective reconstruction + self-calibration (with auto, an image set of one size then runs calibrated with that K)")
+    cal.add_argument("--uncalibrated", action="store_true",
+                     help="ignore any intrinsics: projective reconstruction + self-calibration (with auto, an "
+                          "image set of one size then runs calibrated with that K)")
     p.add_argument("--features", default=FeatureOptions.backend, choices=BACKENDS,
                    help="SIFT extractor: OpenCV's (default, fast) or COLMAP's (more matches on small or low-contrast "
                         "photos, 2 to 5 times the front end's time)")
