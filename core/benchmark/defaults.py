@@ -31,7 +31,6 @@ from pathlib import Path
 import numpy as np
 
 from ..pipeline import Inputs, PipelineOptions, load_input
-from ..refine.filtering import all_observation_errors
 from ..solver import SHAPE_FACTOR
 from .common import linea_on_graph, markdown_table, median, write_json
 
@@ -159,9 +158,9 @@ def _all_observations(inputs: Inputs, options: PipelineOptions) -> dict:
         r = pipeline.run(inputs.path, options, inputs=inputs)
     except Exception as e:  # a setting that breaks the input: a failed run, not the end of the sweep
         return {"error": f"{type(e).__name__}: {e}", "registered_fraction": 0.0}
-    m = r.models[0]
+    m = r.models[0]  # the largest, as `linea benchmark tracks` measures it
     return {"registered_fraction": m.n_registered / inputs.graph.n_images, "seconds": r.timings["total"],
-            "reprojection_px_all": all_observation_errors(m, inputs.tracks).mean}
+            "reprojection_px_all": r.reprojection([m])["mean_px"]}
 
 
 # (run part, metric, header): the error each input kind is judged by
@@ -197,15 +196,15 @@ def summary_tables(runs: list[dict]) -> str:
 
 def shape_margin(runs: list[dict]) -> str:
     """How far the centre re-solves of the default runs changed their triplets' shapes, against the bound."""
-    kept, refused = [], []
+    kept, not_kept = [], []  # not kept: over the bound, or within it but reprojecting worse than the one kept
     for r in (r for r in runs if r["kind"] == "calibrated" and r["setting"] == "defaults"):
         d = r["default"]
         for source, change in (d.get("resolve_shape_change") or {}).items():
-            (kept if source == d.get("cameras_from") else refused).append(change)
-    if not kept and not refused:
+            (kept if source == d.get("cameras_from") else not_kept).append(change)
+    if not kept and not not_kept:
         return "No centre re-solve ran."
-    above = sum(c > SHAPE_FACTOR for c in refused)
+    above = sum(c > SHAPE_FACTOR for c in not_kept)
     return (f"Centre re-solves of the calibrated runs, against the bound SHAPE_FACTOR = {SHAPE_FACTOR:g} on the change "
             f"of their triplets' shapes: {len(kept)} kept (largest change {max(kept, default=float('nan')):.3f}, "
-            f"median {median(kept):.3f}); {len(refused)} not kept, {above} of them over the bound "
-            f"(changes {', '.join(f'{c:.3f}' for c in sorted(refused)) or '-'}).")
+            f"median {median(kept):.3f}); {len(not_kept)} not kept, {above} of them over the bound "
+            f"(changes {', '.join(f'{c:.3f}' for c in sorted(not_kept)) or '-'}).")
