@@ -63,11 +63,51 @@ def world_bearings(R: np.ndarray, K: np.ndarray, tracks: Tracks) -> np.ndarray:
     return ray / np.linalg.norm(ray, axis=1, keepdims=True)
 
 
-def _block_sparse(rows: np.ndarray, cols: np.ndarray, blocks: np.ndarray, shape: tuple[int, int]) -> sp.csr_matrix:
-    """A sparse matrix from 3x3 blocks placed at block rows/cols (duplicates add up)."""
-    r = (3 * rows[:, None, None] + np.arange(3)[None, :, None]).repeat(3, axis=2)
-    c = (3 * cols[:, None, None] + np.arange(3)[None, None, :]).repeat(3, axis=1)
-    return sp.csr_matrix((blocks.ravel(), (r.ravel(), c.ravel())), shape=shape)
+class _CameraSystem:
+    """The cameras' reduced system of observations (i, j): S = Hcc - Hcx Hxx^-1 Hxc, the points eliminated.
+
+    With b x b blocks Q_o per observation (Hcx has -Q_o at (i, j)), S is
+    blockdiag(sum Q_o) - A B^T, where A and B hold Q_o Hxx_j^-1 and Q_o at
+    (i, j) as block-sparse rows, one per camera: one product of 3x3 blocks.
+    Scalar sparse matrices, Hxx^-1 among them, and two products took 3.5
+    times as long at 500 cameras. The observations must be sorted by camera.
+    """
+
+    def __init__(self, i: np.ndarray, j: np.ndarray, n: int, N: int):
+        if np.any(np.diff(i) < 0):
+            raise ValueError("observations must be sorted by camera")
+        self.i, self.j, self.n, self.N = i, j, n, N
+        self.indptr = np.r_[0, np.cumsum(np.bincount(i, minlength=n))]
+        ones, k = np.ones(len(i)), np.arange(len(i))
+        # sums per camera and per point, of all entries of a block at once (a bincount per entry took a
+        # sixth of the solve at 100 cameras)
+        self._by_camera = sp.csr_matrix((ones, k, self.indptr), shape=(n, len(i)))
+        self._by_point = sp.csr_matrix((ones, (j, k)), shape=(N, len(i)))
+
+    def per_camera(self, blocks: np.ndarray) -> np.ndarray:
+        """Per-camera sums of per-observation blocks (k, ...)."""
+        return (self._by_camera @ blocks.reshape(len(blocks), -1)).reshape((self.n,) + blocks.shape[1:])
+
+    def per_point(self, blocks: np.ndarray) -> np.ndarray:
+        """Per-point sums of per-observation blocks (k, ...)."""
+        return (self._by_point @ blocks.reshape(len(blocks), -1)).reshape((self.N,) + blocks.shape[1:])
+
+    def reduced(self, Q: np.ndarray, Hxx_inv: np.ndarray) -> sp.csr_matrix:
+        """S for blocks Q (k, b, b) and the points' Hxx^-1 (N, b, b)."""
+        b, n = Q.shape[1], self.n
+        shape = (b * n, b * self.N)
+        A = sp.bsr_matrix((np.matmul(Q, Hxx_inv[self.j]), self.j, self.indptr), shape=shape)
+        B = sp.bsr_matrix((Q, self.j, self.indptr), shape=shape)
+        Hcc = sp.bsr_matrix((self.per_camera(Q), np.arange(n), np.arange(n + 1)), shape=(b * n, b * n))
+        return (Hcc - A @ B.T).tocsr()
+
+    def to_cameras(self, Q: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Hcx y for per-point vectors y (N, b): (n, b)."""
+        return -self.per_camera(np.einsum("kab,kb->ka", Q, y[self.j]))
+
+    def to_points(self, Q: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """Hxc c for per-camera vectors c (n, b): (N, b)."""
+        return -self.per_point(np.einsum("kab,kb->ka", Q, c[self.i]))
 
 
 def _bearing_start(i, j, v, C, X, unseen, iterations: int = 30):
@@ -81,6 +121,7 @@ def _bearing_start(i, j, v, C, X, unseen, iterations: int = 30):
     n, N = len(C), len(X)
     C, X = C.copy(), X.copy()
     free = np.arange(n) != 0
+    system = _CameraSystem(i, j, n, N)
     for _ in range(iterations):
         r = X[j] - C[i]
         rr = np.maximum(np.einsum("ki,ki->k", r, r), 1e-300)
@@ -89,15 +130,14 @@ def _bearing_start(i, j, v, C, X, unseen, iterations: int = 30):
         w = 1.0 / (1.0 + (res / (3.0 * max(1.4826 * float(np.median(res)), 1e-9))) ** 2)  # Cauchy
         a, g = w * d * d, (w * d)[:, None] * v
         hx = np.bincount(j, weights=a, minlength=N) + 1e-300
-        B = sp.csr_matrix((a, (i, j)), shape=(n, N))
-        gx = np.stack([np.bincount(j, weights=g[:, k], minlength=N) for k in range(3)], axis=1)
-        gc = -np.stack([np.bincount(i, weights=g[:, k], minlength=n) for k in range(3)], axis=1)
-        S = (sp.diags(np.bincount(i, weights=a, minlength=n)) - B @ sp.diags(1.0 / hx) @ B.T).tocsr()
-        rhs = gc + B @ (gx / hx[:, None]) - S[:, [0]] @ C[[0]]
+        gx, gc = system.per_point(g), -system.per_camera(g)
+        S = system.reduced(a[:, None, None], 1.0 / hx[:, None, None])
+        # B y = sum of a_o y_j at camera i, B the n x N matrix of the a_o (the same coupling for all coordinates)
+        rhs = gc + system.per_camera(a[:, None] * (gx / hx[:, None])[j]) - S[:, [0]] @ C[[0]]
         Sf = S[free][:, free]
         Sf = Sf + 1e-12 * max(float(Sf.diagonal().mean()), 1e-300) * sp.identity(Sf.shape[0])
         C[free] = spla.splu(sp.csc_matrix(Sf)).solve(rhs[free])
-        X_new = (gx + B.T @ C) / hx[:, None]
+        X_new = (gx + system.per_point(a[:, None] * C[i])) / hx[:, None]
         X = np.where(unseen[:, None], X, X_new)
     return C, X
 
@@ -111,26 +151,6 @@ def _angle_residuals(i, j, v, C, X):
     return e, d, r
 
 
-def _sum_blocks(index: np.ndarray, blocks: np.ndarray, size: int) -> np.ndarray:
-    """Per-index sums of (k, ...) blocks: one bincount per entry, not a loop over observations."""
-    flat = blocks.reshape(len(blocks), -1)
-    out = np.stack([np.bincount(index, weights=flat[:, q], minlength=size) for q in range(flat.shape[1])], axis=1)
-    return out.reshape((size,) + blocks.shape[1:])
-
-
-def _coupling_blocks(i, j, Q, n: int, N: int):
-    """Hcx and Hcc of the normal equations, from each observation's 3x3 block Q (d/dC = -d/dX)."""
-    return _block_sparse(i, j, -Q, (3 * n, 3 * N)), _block_sparse(i, i, Q, (3 * n, 3 * n))
-
-
-def _reduced_system(Hcx, Hcc, Hxx_inv):
-    """Hxx^-1 as a sparse matrix and the cameras' 3n x 3n system S = Hcc - Hcx Hxx^-1 Hxc: the points
-    eliminated per point."""
-    N = len(Hxx_inv)
-    Hinv = _block_sparse(np.arange(N), np.arange(N), Hxx_inv, (3 * N, 3 * N))
-    return Hinv, Hcc - Hcx @ Hinv @ Hcx.T
-
-
 def _solve_in_gauge(S, b: np.ndarray, free: np.ndarray, a: np.ndarray, D: float) -> np.ndarray:
     """argmin c^T S c - 2 b^T c subject to a^T c = D, over the free coordinates (the others 0), as (n, 3)."""
     lu = spla.splu(sp.csc_matrix(S[free][:, free]))
@@ -140,7 +160,8 @@ def _solve_in_gauge(S, b: np.ndarray, free: np.ndarray, a: np.ndarray, D: float)
     return c.reshape(-1, 3)
 
 
-def _true_angle_minimum(i, j, v, C, X, unseen, free, a, iterations: int = 20, tol: float = 1e-5):
+def _true_angle_minimum(i, j, v, C, X, unseen, free, a, system: _CameraSystem, iterations: int = 20,
+                        tol: float = 1e-5):
     """Levenberg-Marquardt on the angle residuals themselves, from the reweighted solve's end (see refine_positions).
 
     The reweighted solve holds each weight 1/d^2 at the previous depths, so
@@ -175,16 +196,16 @@ def _true_angle_minimum(i, j, v, C, X, unseen, free, a, iterations: int = 20, to
         J = (np.eye(3)[None] - v[:, :, None] * v[:, None, :] - r[:, :, None] * u[:, None, :]) / d[:, None, None]
         Q = w[:, None, None] * np.einsum("kai,kaj->kij", J, J)  # d r / d X; d r / d C is its negative
         g = w[:, None] * np.einsum("kai,ka->ki", J, r)
-        Hxx, gx = _sum_blocks(j, Q, N), _sum_blocks(j, g, N)
-        gc = -_sum_blocks(i, g, n)
-        Hcx, Hcc = _coupling_blocks(i, j, Q, n, N)  # the same for every damping tried below
+        Hxx, gx = system.per_point(Q), system.per_point(g)
+        gc = -system.per_camera(g)
         level = float(np.mean(np.trace(Hxx, axis1=1, axis2=2))) + 1e-300
         while True:
             Hxx_inv = np.linalg.inv(Hxx + (damping + 1e-12) * level * np.eye(3))
-            Hinv, S = _reduced_system(Hcx, Hcc, Hxx_inv)
+            S = system.reduced(Q, Hxx_inv)
             S = S + damping * float(S.diagonal().mean()) * sp.identity(3 * n)
-            dc = _solve_in_gauge(S, Hcx @ (Hinv @ gx.ravel()) - gc.ravel(), free, a, 0.0)
-            dx = -np.einsum("kij,kj->ki", Hxx_inv, gx + (Hcx.T @ dc.ravel()).reshape(N, 3))
+            rhs = system.to_cameras(Q, np.einsum("kij,kj->ki", Hxx_inv, gx)) - gc
+            dc = _solve_in_gauge(S, rhs.ravel(), free, a, 0.0)
+            dx = -np.einsum("kij,kj->ki", Hxx_inv, gx + system.to_points(Q, dc))
             dx[unseen] = 0.0
             e2, d2, r2 = _angle_residuals(i, j, v, C + dc, X + dx)
             f2 = cost(r2) if np.all(np.isfinite(r2)) else np.inf
@@ -213,8 +234,9 @@ def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks
     """
     n, N = len(C), tracks.n_tracks
     seen_twice = tracks.lengths[tracks.track] >= 2
-    i, j = tracks.image[seen_twice], tracks.track[seen_twice]
-    v = world_bearings(R, K, tracks)[seen_twice]
+    use = np.flatnonzero(seen_twice)[np.lexsort((tracks.track[seen_twice], tracks.image[seen_twice]))]
+    i, j = tracks.image[use], tracks.track[use]  # by camera, as the cameras' system needs them
+    v = world_bearings(R, K, tracks)[use]
     proj = np.eye(3)[None] - v[:, :, None] * v[:, None, :]  # (obs, 3, 3): removes the bearing direction
     origin = C[0].copy()
     C, X = C - origin, X - origin
@@ -230,6 +252,7 @@ def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks
     a = np.zeros(3 * n)
     a[3 * far: 3 * far + 3] = C[far] / D
     a = a[free]
+    system = _CameraSystem(i, j, n, N)
     for _ in range(iterations):
         ray = X[j] - C[i]
         d = np.linalg.norm(ray, axis=1)  # finite: the points were made finite above
@@ -245,21 +268,21 @@ def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks
         Q = w[:, None, None] * proj
         # normal equations [[Hcc, Hcx], [Hxc, Hxx]]; a faint pull mu towards the current points keeps
         # the depth of nearly parallel rays (points near the epipole of forward motion) finite
-        Hxx = _sum_blocks(j, Q, N)
+        Hxx = system.per_point(Q)
         mu = 1e-9 * float(np.mean(np.trace(Hxx, axis1=1, axis2=2)))
         Hxx += mu * np.eye(3)
         Hxx_inv = np.linalg.inv(Hxx)
         pull = mu * X
-        Hcx, Hcc = _coupling_blocks(i, j, Q, n, N)
-        Hinv, S = _reduced_system(Hcx, Hcc, Hxx_inv)
+        S = system.reduced(Q, Hxx_inv)
         eps = 1e-9 * float(S.diagonal().mean())  # the same faint pull for cameras left without observations
         S = S + eps * sp.identity(3 * n)
-        c = _solve_in_gauge(S, eps * C.ravel() - Hcx @ (Hinv @ pull.ravel()), free, a, D)
-        X_new = np.einsum("kij,kj->ki", Hxx_inv, pull - (Hcx.T @ c.ravel()).reshape(N, 3))
+        rhs = eps * C - system.to_cameras(Q, np.einsum("kij,kj->ki", Hxx_inv, pull))
+        c = _solve_in_gauge(S, rhs.ravel(), free, a, D)
+        X_new = np.einsum("kij,kj->ki", Hxx_inv, pull - system.to_points(Q, c))
         X_new[unseen] = X[unseen]
         change = np.linalg.norm(c - C) / max(np.linalg.norm(C), 1e-12)
         C, X = c, X_new
         if change < tol:
             break
-    C, X = _true_angle_minimum(i, j, v, C, X, unseen, free, a)
+    C, X = _true_angle_minimum(i, j, v, C, X, unseen, free, a, system)
     return C + origin, X + origin
