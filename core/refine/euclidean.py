@@ -46,6 +46,16 @@ MAX_DIRECT_SOLVER_IMAGES = int(np.sqrt(SCHUR_MEMORY_BYTES / 8.0) // 6)  # 2730
 FUNCTION_TOLERANCE = 1e-6
 FUNCTION_TOLERANCE_INTRINSICS = 1e-8
 
+# Ceres's inner iterations: after each Levenberg-Marquardt step, each point (and, where they are free, each
+# camera) is refined alone, which follows the curved valley between depth and position that the linearised
+# step cuts across. Measured on the models the first BA round starts from (one-off scripts on
+# `bundle_adjust`, the same start both ways): on two synthetic 300-frame KITTI windows, calibrated, 9 + 5
+# iterations became 5 + 2 and the time fell by 22 and 30 % at the same positions (0.0031 and 0.0036 m). End
+# to end on the track files (`linea benchmark tracks`), every reprojection error is the same to 3 decimals,
+# and De Guerre, Golden Statue and Park Gate took 19 to 25 % less time; on real KITTI 06 sub-sequences the
+# same positions to 4 decimals, BA 0.05 s slower on 5 frames and 39 % faster on 20.
+INNER_ITERATIONS = True
+
 
 # An observation couples its camera, through its point, with every other view of the track: the Schur
 # complement that Ceres forms each iteration costs the sum of the squared track lengths, not the number of
@@ -174,6 +184,7 @@ def _options(loss: str, loss_scale_px: float, max_iterations: int, num_threads: 
     options.ceres.solver_options.max_num_iterations = int(max_iterations)
     options.ceres.solver_options.num_threads = int(num_threads)
     options.ceres.solver_options.function_tolerance = function_tolerance
+    options.ceres.solver_options.use_inner_iterations = INNER_ITERATIONS
     options.ceres.max_num_images_direct_sparse_cpu_solver = MAX_DIRECT_SOLVER_IMAGES
     return options
 
