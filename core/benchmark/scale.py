@@ -120,7 +120,8 @@ def render_folder(scene, folder: Path) -> tuple[Path, Path]:
     return images, K_file
 
 
-def _row(label: str, n: int, timings: dict, peak: dict, model, scene, extra: dict | None = None) -> dict:
+def _row(label: str, n: int, timings: dict, peak: dict, model, truth, extra: dict | None = None) -> dict:
+    """A table row; `truth` starts with the true (R, C)."""
     row = {"input": label, "n": n, "peak_mb": max(peak.values(), default=np.nan)}
     for stage in STAGES:
         row[f"{stage}_s"] = timings.get(stage, np.nan)
@@ -128,7 +129,7 @@ def _row(label: str, n: int, timings: dict, peak: dict, model, scene, extra: dic
     row["total_s"] = sum(v for k, v in timings.items() if k in STAGES)
     row["registered_fraction"] = model.n_registered / n
     if model.metric:
-        row["position_error"] = pose_errors(model.R, model.C, model.registered, scene.R, scene.C).mean_position
+        row["position_error"] = pose_errors(model.R, model.C, model.registered, *truth[:2]).mean_position
     row.update(extra or {})
     return row
 
@@ -144,12 +145,12 @@ def run_images(n: int, seed: int, threads: int, workdir: Path) -> dict:
                               frontend=FrontendOptions(threads=threads))
     with StageMonitor() as mon:
         result = pipeline.run(images, options, cache=workdir / "database.db", on_stage=mon.on_stage)
-    return _row("image folder", n, result.timings, mon.peak, result.models[0], scene,
+    return _row("image folder", n, result.timings, mon.peak, result.models[0], (scene.R, scene.C),
                 {"render_s": render_s, "method": result.method})
 
 
-def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1, calibrated: bool = True) -> dict:
-    """One track-level scene through the pipeline; uncalibrated, from fundamental matrices to the metric upgrade."""
+def _track_input(n: int, seed: int, threads: int, calibrated: bool):
+    """A track-level scene's measured graph and tracks as Inputs, and its true (R, C, K)."""
     from .. import pipeline
     from ..tracks import build_tracks
     from ..synthetic import MeasureOptions, measure
@@ -159,6 +160,24 @@ def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1, calibr
                                           max_pairs_per_image=8, threads=threads))
     graph = pipeline.screen_baselines(graph)  # as load_input does: the trajectory may stand still
     inputs = Inputs("synthetic", Path("."), graph, build_tracks(graph), "ground-truth K" if calibrated else "none")
+    return inputs, (scene.R, scene.C, scene.K)
+
+
+def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1, calibrated: bool = True) -> dict:
+    """One track-level scene through the pipeline; uncalibrated, from fundamental matrices to the metric upgrade.
+
+    The scene is made in a process of its own, which hands over only its result. Making it peaks at 10.5 GiB
+    at 2000 cameras, and the freed heap stayed resident: 4.7 GiB for 2.0 GiB of scene, graph and tracks,
+    which the memory of every stage then counted as Linea's.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from .. import pipeline
+
+    with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
+        inputs, truth = pool.submit(_track_input, n, seed, threads, calibrated).result()
+    graph = inputs.graph
     # the threads run an uncalibrated scene's calibration windows too, as the command line's --threads does
     options = PipelineOptions(seed=seed, method=method, frontend=FrontendOptions(threads=threads))
     label = "tracks" if calibrated else "tracks, uncalibrated"
@@ -176,8 +195,8 @@ def run_tracks(n: int, seed: int, method: str = "auto", threads: int = 1, calibr
              "triplets": int(r.cover.kept.sum()), "calibrated": calibrated,
              "reprojection_px": r.reprojection([m])["mean_px"]}  # over all observations, as EVALUATION.md counts
     if not calibrated:
-        extra["focal_error"] = float(np.median(m.K[m.registered, 0, 0]) / scene.K[0, 0, 0] - 1.0)
-    return _row(label, n, timings, mon.peak, m, scene, extra)
+        extra["focal_error"] = float(np.median(m.K[m.registered, 0, 0]) / truth[2][0, 0, 0] - 1.0)
+    return _row(label, n, timings, mon.peak, m, truth, extra)
 
 
 def growth(rows: list[dict]) -> dict[str, float]:
