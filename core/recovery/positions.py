@@ -68,9 +68,10 @@ class _CameraSystem:
 
     With b x b blocks Q_o per observation (Hcx has -Q_o at (i, j)), S is
     blockdiag(sum Q_o) - A B^T, where A and B hold Q_o Hxx_j^-1 and Q_o at
-    (i, j) as block-sparse rows, one per camera: one product of 3x3 blocks.
-    Scalar sparse matrices, Hxx^-1 among them, and two products took 3.5
-    times as long at 500 cameras. The observations must be sorted by camera.
+    (i, j) as block-sparse rows, one per camera: one product of 3x3 blocks,
+    where the same product of scalar sparse matrices took 3.6 times as long
+    at 500 cameras (and the old way, through Hxx^-1 as a sparse matrix, two
+    of them). The observations must be sorted by camera.
     """
 
     def __init__(self, i: np.ndarray, j: np.ndarray, n: int, N: int):
