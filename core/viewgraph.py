@@ -34,6 +34,13 @@ class ViewGraph:
     colors: list[np.ndarray] | None = None  # per image (k_i, 3) uint8 keypoint colours
     info: dict = field(default_factory=dict)
 
+    def __post_init__(self):
+        # keypoint indices as int32, half the memory of int64: the matches are most of a large input's
+        # (1.3 GiB of the 2.0 GiB of a 2000-camera scene's graph and tracks)
+        self.inliers = [np.asarray(m, np.int32).reshape(-1, 2) for m in self.inliers]
+        if self.putative is not None:
+            self.putative = [np.asarray(m, np.int32).reshape(-1, 2) for m in self.putative]
+
     @property
     def n_images(self) -> int:
         return len(self.names)

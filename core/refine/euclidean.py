@@ -156,6 +156,7 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
     _solve(rec, options, cancel)
     out = from_pycolmap(rec, model)  # every track's observations, undistorted again with the refined lens
     if not joint:  # the points on all their views, the cameras held
+        del rec  # before the next one is built: at 2000 cameras each holds millions of observations
         rec = to_pycolmap(out, shared_camera=shared_focal)
         options = _options(loss, loss_scale_px, max_iterations, num_threads, FUNCTION_TOLERANCE)
         options.refine_rig_from_world = False
