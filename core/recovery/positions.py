@@ -184,7 +184,7 @@ def _true_angle_minimum(i, j, v, C, X, unseen, free, a, system: _CameraSystem, i
     step for 20 steps of 1e-6 to 1e-7 of the extent, which cost half a
     second a run and moved nothing that the solve can resolve.
     """
-    n, N = len(C), len(X)
+    n = len(C)
     e, d, r = _angle_residuals(i, j, v, C, X)
     if not np.all(np.isfinite(r)):  # a point on its camera: nothing to differentiate; keep the solve's end
         return C, X
