@@ -156,13 +156,9 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
     _solve(rec, options, cancel)
     out = from_pycolmap(rec, model)  # every track's observations, undistorted again with the refined lens
     if not joint:  # the points on all their views, the cameras held
-        del rec  # before the next one is built: at 2000 cameras each holds millions of observations
-        rec = to_pycolmap(out, shared_camera=shared_focal)
-        options = _options(loss, loss_scale_px, max_iterations, num_threads, FUNCTION_TOLERANCE)
-        options.refine_rig_from_world = False
-        options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
-        _solve(rec, options, cancel)
-        out = from_pycolmap(rec, out)
+        del rec
+        out = _refine_points(out, shared_focal, _options(loss, loss_scale_px, max_iterations, num_threads,
+                                                         FUNCTION_TOLERANCE), cancel)
     after = out.mean_reprojection_error()
     if not np.isfinite(after):
         raise ReconstructionError("bundle adjustment diverged")
@@ -173,6 +169,31 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
         "joint_views_per_track": cap,
     }
     return out
+
+
+# With the cameras held, each point is a problem of its own, so the points are refined in parts of at most
+# this many observations: Ceres's problem holds some 250 bytes per observation, and a 2000-camera KITTI
+# trajectory has 9.7 million.
+POINTS_PER_SOLVE_OBSERVATIONS = 2_000_000
+
+
+def _refine_points(model: Model, shared_focal: bool, options, cancel) -> Model:
+    """`model` with its points refined on all their views, the cameras held, POINTS_PER_SOLVE_OBSERVATIONS
+    observations at a time (whole tracks)."""
+    options.refine_rig_from_world = False
+    options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
+    views = np.bincount(model.tracks.track, minlength=model.tracks.n_tracks)
+    part = np.cumsum(views) // POINTS_PER_SOLVE_OBSERVATIONS  # consecutive tracks, whole
+    points = model.points.copy()
+    for k in np.unique(part):
+        mine = part == k
+        sub = replace(model, points=model.points[mine], tracks=model.tracks.select(mine),
+                      colors=None if model.colors is None else model.colors[mine])
+        rec = to_pycolmap(sub, shared_camera=shared_focal)
+        _solve(rec, options, cancel)
+        points[mine] = from_pycolmap(rec, sub).points
+        del rec
+    return replace(model, points=points)
 
 
 def _options(loss: str, loss_scale_px: float, max_iterations: int, num_threads: int, function_tolerance: float):

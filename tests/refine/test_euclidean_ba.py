@@ -75,6 +75,29 @@ def test_long_tracks_solved_on_fewer_views_still_converge_and_keep_every_observa
     assert whole.info["bundle_adjustment"]["joint_views_per_track"] is None
 
 
+def test_the_points_refined_in_parts_end_where_they_end_refined_at_once(monkeypatch):
+    """With the cameras held every point is its own problem: solved a few hundred observations at a time, the
+    points and cameras come out as from one solve (noisy data, so both end at a real minimum, not zero)."""
+    import core.refine.euclidean as eu
+
+    m, _ = _model(n=12, n_points=2000, seed=4)
+    rng = np.random.default_rng(5)
+    m = replace(m, tracks=replace(m.tracks, xy=m.tracks.xy + rng.normal(0, 0.5, m.tracks.xy.shape)))
+    p = _perturb(m, seed=2, rot_deg=0.1, shift=0.02)
+    solves = []
+    solve = eu._solve
+    monkeypatch.setattr(eu, "_solve", lambda rec, *a: (solves.append(rec.num_points3D()), solve(rec, *a)))
+    once = bundle_adjust(p, max_coupling=4.0)
+    assert len(solves) == 2  # the joint solve, then the points in one piece
+    monkeypatch.setattr(eu, "POINTS_PER_SOLVE_OBSERVATIONS", 300)
+    parts = bundle_adjust(p, max_coupling=4.0)
+    assert len(solves) - 3 >= 10 and sum(solves[3:]) == solves[1]  # ten parts or more, every point in one
+    np.testing.assert_array_equal(parts.C, once.C)  # the joint solve is the same; the points alone differ
+    scale = np.ptp(m.points, axis=0).max()
+    assert np.max(np.linalg.norm(parts.points - once.points, axis=1)) < 1e-6 * scale
+    assert abs(parts.mean_reprojection_error() - once.mean_reprojection_error()) < 1e-6
+
+
 def test_shared_focal_is_refined_for_self_calibration():
     m, _ = _model(seed=2)
     p = _perturb(m, seed=3, focal=1.03)
