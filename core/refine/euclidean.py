@@ -50,10 +50,11 @@ FUNCTION_TOLERANCE_INTRINSICS = 1e-8
 # camera) is refined alone, which follows the curved valley between depth and position that the linearised
 # step cuts across. Measured on the models the first BA round starts from (one-off scripts on
 # `bundle_adjust`, the same start both ways): on two synthetic 300-frame KITTI windows, calibrated, 9 + 5
-# iterations became 5 + 2 and the time fell by 22 and 30 % at the same positions (0.0031 and 0.0036 m). End
-# to end on the track files (`linea benchmark tracks`), every reprojection error is the same to 3 decimals,
-# and De Guerre, Golden Statue and Park Gate took 19 to 25 % less time; on real KITTI 06 sub-sequences the
-# same positions to 4 decimals, BA 0.05 s slower on 5 frames and 39 % faster on 20.
+# iterations became 5 + 2 and the time fell by 22 and 30 % at the same positions (0.0031 and 0.0036 m); on
+# the track files, self-calibrated, Golden Statue's first round took 4.1 s against 8.6 s, Drinking Fountain's
+# 0.36 against 1.02 s, at the same focal length to 0.1 px. End to end (`linea benchmark tracks`) every
+# reprojection error is the same to 3 decimals; on real KITTI 06 sub-sequences the same positions to 4
+# decimals, BA 0.05 s slower on 5 frames and 39 % faster on 20.
 INNER_ITERATIONS = True
 
 
