@@ -173,8 +173,8 @@ def bundle_adjust(model: Model, refine_focal: bool = False, shared_focal: bool |
 
 
 # With the cameras held, each point is a problem of its own, so the points are refined in parts of at most
-# this many observations: Ceres's problem holds some 250 bytes per observation, and a 2000-camera KITTI
-# trajectory has 9.7 million.
+# this many observations. A 2000-camera KITTI trajectory has 9.7 million, and splitting them into parts of
+# 2 million lowered the run's peak by 991 MiB (`linea benchmark scale`), about 130 bytes per observation.
 POINTS_PER_SOLVE_OBSERVATIONS = 2_000_000
 
 
