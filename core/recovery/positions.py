@@ -111,7 +111,7 @@ class _CameraSystem:
         return -self.per_point(np.einsum("kab,kb->ka", Q, c[self.i]))
 
 
-def _bearing_start(i, j, v, C, X, unseen, iterations: int = 30):
+def _bearing_start(i, j, v, C, X, unseen, system: _CameraSystem, iterations: int = 30):
     """A few rounds of min sum |d_ij (X_j - C_i) - v_ij|^2 (d_ij >= 0), camera 0 fixed; see the module docstring.
 
     For fixed d every weight is isotropic (d^2 I), so the points drop out
@@ -122,7 +122,6 @@ def _bearing_start(i, j, v, C, X, unseen, iterations: int = 30):
     n, N = len(C), len(X)
     C, X = C.copy(), X.copy()
     free = np.arange(n) != 0
-    system = _CameraSystem(i, j, n, N)
     for _ in range(iterations):
         r = X[j] - C[i]
         rr = np.maximum(np.einsum("ki,ki->k", r, r), 1e-300)
@@ -245,15 +244,15 @@ def refine_positions(R: np.ndarray, C: np.ndarray, K: np.ndarray, tracks: Tracks
         return C + origin, X + origin
     unseen = np.bincount(j, minlength=N) == 0
     X = np.where(np.isfinite(X), X, 0.0)
+    system = _CameraSystem(i, j, n, N)  # one layout for every system of this solve
     if bearing_start:
-        C, X = _bearing_start(i, j, v, C, X, unseen)
+        C, X = _bearing_start(i, j, v, C, X, unseen, system)
     far = int(np.argmax(np.linalg.norm(C, axis=1)))
     D = float(np.linalg.norm(C[far]))
     free = np.repeat(np.arange(n) != 0, 3)  # camera 0 stays at the origin
     a = np.zeros(3 * n)
     a[3 * far: 3 * far + 3] = C[far] / D
     a = a[free]
-    system = _CameraSystem(i, j, n, N)
     for _ in range(iterations):
         ray = X[j] - C[i]
         d = np.linalg.norm(ray, axis=1)  # finite: the points were made finite above
