@@ -98,9 +98,9 @@ def averaged_pairs(result) -> np.ndarray:
     g = result.inputs.graph
     a = result.averaged
     used = np.zeros(len(g.pairs), bool)
-    if len(a.triplets) == 0 or len(g.pairs) == 0:
+    t = np.sort(a.triplets[a.averaged], axis=1)
+    if len(t) == 0 or len(g.pairs) == 0:
         return used
-    t = np.sort(a.triplets, axis=1)
     pb = PairBlocks(g.n_images, g.pairs, np.zeros((len(g.pairs), 3, 3)))
     for u, w in ((0, 1), (0, 2), (1, 2)):
         real = t[:, w] < g.n_images
@@ -180,11 +180,12 @@ def triplet_averaging_residuals(result) -> np.ndarray:
     c, a = result.cover, result.averaged
     out = np.full(len(c.triplets), np.nan)
     res = a.result.triplet_residual
-    if res is None or len(a.triplets) == 0 or len(c.triplets) == 0:
+    averaged = a.triplets[a.averaged]
+    if res is None or len(averaged) == 0 or len(c.triplets) == 0:
         return out
-    n = max(int(a.triplets.max()), int(c.triplets.max())) + 1
+    n = max(int(averaged.max()), int(c.triplets.max())) + 1
     key = lambda t: (t[:, 0].astype(np.int64) * n + t[:, 1]) * n + t[:, 2]  # noqa: E731
-    ka, kc = key(np.sort(a.triplets, axis=1)), key(np.sort(c.triplets, axis=1))
+    ka, kc = key(np.sort(averaged, axis=1)), key(np.sort(c.triplets, axis=1))
     order = np.argsort(ka)
     pos = np.minimum(np.searchsorted(ka[order], kc), len(ka) - 1)
     hit = ka[order][pos] == kc

@@ -197,7 +197,9 @@ class Result:
             "averaging": {"setting": self.averaged.method, "iterations": self.averaged.result.iterations,
                           "converged": self.averaged.result.converged,
                           "essential_constraints": self.averaged.result.essential_constraints,
-                          "triplets_averaged": int(len(self.averaged.triplets))},
+                          "triplets_averaged": int(self.averaged.averaged.sum()),
+                          # collinear triplets recovered and stitched, their pairs averaged through their virtual cameras
+                          "triplets_recovered_only": int((~self.averaged.averaged).sum())},
             "models": [{"n_registered": m.n_registered, "n_points": int(len(m.points)),
                         "mean_reprojection_error_px": m.mean_reprojection_error(),
                         "projective_ba_error_px": m.info.get("projective_ba", {}).get("mean_error_px"),

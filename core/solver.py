@@ -45,6 +45,10 @@ REFINE_STEPS = ("none", "rotations", "tracks")
 # VC's virtual cameras: "auto" builds them except where they are measured to change nothing, that is on
 # calibrated input whose centres are re-solved from all tracks (see `builds_virtual_cameras`)
 VIRTUAL_CAMERAS = ("auto", "on", "off")
+# whether a collinear triplet that has a virtual camera is averaged itself as well, or only recovered and
+# stitched, its pairs then averaged through its virtual camera's three triplets: "auto" is off on
+# calibrated input and on uncalibrated (see `averages_collinear_triplets`)
+AVERAGE_COLLINEAR = ("auto", "on", "off")
 
 
 @dataclass(frozen=True)
@@ -53,7 +57,7 @@ class SolverOptions:
     averaging: AveragingOptions = field(default_factory=AveragingOptions)
     max_pair_matches: int = 200  # 2-view inliers per pair used for cheirality
     max_triplet_matches: int = 300  # 3-view matches per triplet for the collinear parameter
-    average_collinear_triplets: bool = True  # VC: also average the real collinear triplets
+    average_collinear_triplets: str = "auto"  # one of AVERAGE_COLLINEAR (VC with virtual cameras only)
     virtual_cameras: str = "auto"  # one of VIRTUAL_CAMERAS (VC only)
     refine: str = "tracks"  # one of REFINE_STEPS (calibrated input)
 
@@ -64,6 +68,9 @@ class SolverOptions:
             object.__setattr__(self, "virtual_cameras", "on" if self.virtual_cameras else "off")
         if self.virtual_cameras not in VIRTUAL_CAMERAS:
             raise ValueError(f"unknown virtual camera setting {self.virtual_cameras!r}: one of {', '.join(VIRTUAL_CAMERAS)}")
+        if self.average_collinear_triplets not in AVERAGE_COLLINEAR:
+            raise ValueError(f"unknown setting for averaging collinear triplets {self.average_collinear_triplets!r}: "
+                             f"one of {', '.join(AVERAGE_COLLINEAR)}")
 
 
 def builds_virtual_cameras(options: SolverOptions, calibrated: bool) -> bool:
@@ -84,6 +91,28 @@ def builds_virtual_cameras(options: SolverOptions, calibrated: bool) -> bool:
     return not (calibrated and options.refine == "tracks")
 
 
+def averages_collinear_triplets(options: SolverOptions, calibrated: bool) -> bool:
+    """Whether a collinear triplet with a virtual camera is averaged itself, besides its virtual triplets.
+
+    A collinear triplet's consistent matrix has rank 4 (Theorems 1 and 2), so
+    on the rank-6 sets its third pair of eigenvalues is noise: its
+    projection follows that noise, the ADMM stalls above its tolerance, and
+    the triplet pulls its pairs towards it. Its three virtual triplets cover
+    the same pairs in general position, which is what the paper adds them
+    for. Calibrated, leaving it out of the averaging (it is still recovered
+    from all its 3-view matches and stitched) lowered the error of the
+    paper's chain on 17 of 18 synthetic runs (line, KITTI-like, mixed; seeds
+    0 to 5) and left real KITTI 06 level. Uncalibrated, the collinearity test
+    runs on F through guessed intrinsics and flags triplets that are far
+    from a line (607 of Sphinx's 715): leaving those out lost constraints
+    that the averaging needs (Sphinx's track file went from 0.43 to 0.65 px
+    after BA), so they stay in (README, "Ablation").
+    """
+    if options.average_collinear_triplets != "auto":
+        return options.average_collinear_triplets == "on"
+    return not calibrated
+
+
 @dataclass
 class Averaged:
     """The averaging stage's output: enriched blocks, triplets used and the ADMM record."""
@@ -92,11 +121,16 @@ class Averaged:
     calibrated: bool
     N: np.ndarray  # (n, 3, 3) per-image normalisation (pixels -> normalised)
     measured: PairBlocks  # normalised measured blocks over images + virtual nodes
-    triplets: np.ndarray  # (t, 3) triplets averaged
+    triplets: np.ndarray  # (t, 3) triplets averaged, recovered or both
     collinear: np.ndarray  # (t,) recovered with the collinear method
     recover: np.ndarray  # (t,) used for recovery and stitching
-    result: AveragingResult
+    result: AveragingResult  # its per-triplet arrays follow triplets[averaged]
     virtual: VirtualCameras | None = None
+    averaged: np.ndarray | None = None  # (t,) averaged by the ADMM (None: all)
+
+    def __post_init__(self):
+        if self.averaged is None:
+            self.averaged = np.ones(len(self.triplets), bool)
 
     @property
     def rank4(self) -> bool:
@@ -261,27 +295,36 @@ def average_tensors(graph: ViewGraph, cover: TripletCover, virtual: VirtualCamer
             # R4's: the position along their line comes from all their 3-view matches, which is
             # far steadier than the single match behind their virtual camera
             triplets, collinear, recover = tri, col.copy(), np.ones(len(tri), bool)
-            if not options.average_collinear_triplets:
-                triplets, collinear, recover = tri[~col], col[~col], recover[~col]
         else:
             triplets, collinear, recover = tri, np.zeros(len(tri), bool), np.ones(len(tri), bool)
     n_total = graph.n_images
     blocks = real
+    averaged = np.ones(len(triplets), bool)
     if method.virtual_cameras and virtual is not None and virtual.n:
         n_total = graph.n_images + virtual.n
         blocks = PairBlocks(n_total, np.concatenate([real.pairs, virtual.pairs]), np.concatenate([real.blocks, virtual.blocks]))
+        if not averages_collinear_triplets(options, calibrated):
+            averaged = ~(collinear & _rows_in(np.sort(triplets, axis=1), virtual.triplet, n_total))
         vt = virtual.triplets()
         triplets = np.concatenate([triplets, vt])
         collinear = np.concatenate([collinear, np.zeros(len(vt), bool)])
         recover = np.concatenate([recover, np.ones(len(vt), bool)])
+        averaged = np.concatenate([averaged, np.ones(len(vt), bool)])
     if len(triplets) == 0:
         raise ReconstructionError(f"the {method.name} cover is empty: no usable triplet of images")
-    res = average(blocks, triplets, setting, options.averaging, progress=progress, cancel=cancel, collinear=collinear)
+    res = average(blocks, triplets[averaged], setting, options.averaging, progress=progress, cancel=cancel,
+                  collinear=collinear[averaged])
     if not res.converged and not (cancel is not None and cancel()):
         log.warning("the %s averaging stopped at its cap of %d iterations without converging (primal %.1e, dual "
                     "%.1e, tolerance %.0e): the averaged tensors may still be moving", setting, res.iterations,
                     res.primal[-1], res.dual[-1], options.averaging.tolerance)
-    return Averaged(setting, calibrated, N, blocks, np.sort(triplets, axis=1), collinear, recover, res, virtual)
+    return Averaged(setting, calibrated, N, blocks, np.sort(triplets, axis=1), collinear, recover, res, virtual, averaged)
+
+
+def _rows_in(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
+    """(len(a),) bool: whether each row of a (sorted triplets of ids below n) is a row of b."""
+    key = lambda t: (t[:, 0].astype(np.int64) * n + t[:, 1]) * n + t[:, 2]  # noqa: E731
+    return np.isin(key(a), key(np.sort(b, axis=1)))
 
 
 def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: SolverOptions = SolverOptions(),

@@ -272,6 +272,10 @@ class TripletInspector(QDialog):
             act = (f"VC keeps it and adds <b style='color:{style.ROLE['virtual']}'>virtual camera v{t.virtual}</b> "
                    f"(node {t.virtual_node}) at the 3D point of the chosen match, off the line of centres, so the "
                    "triplets it forms with the real cameras are in general position.")
+            if math.isnan(t.averaging_residual):
+                act += (" The triplet itself is not averaged: its third pair of eigenvalues would be noise on the "
+                        "rank-6 set, so its pairs are averaged through the virtual camera's triplets. It is "
+                        "still recovered from all its 3-view matches and stitched.")
         elif t.kept and method.rank4:
             act = "R4 averages consecutive triplets with the rank-4 constraint that collinear centres satisfy."
         elif t.kept and t.collinear and method.virtual_cameras:

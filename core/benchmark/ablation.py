@@ -1,13 +1,16 @@
 """`linea benchmark ablation`: what each stage adds, measured on the same inputs through every configuration.
 
-Calibrated configurations: R4, VC, VC without its virtual cameras, and VC
+Calibrated configurations: R4, VC, VC without its virtual cameras, VC with
+its collinear triplets averaged as well (not only through their virtual
+cameras, see `solver.averages_collinear_triplets`), and VC
 and GESFM with the paper's eq. 8 in place of the paired spectrum, each
 through the paper's chain alone (`--refine none`: averaged tensors -> cameras
 per triplet -> stitching) and with the refinement steps added one at a time
 (`rotations`: measured pair rotations and rotation averaging; `tracks`: also
 the centre re-solve from all tracks, the default).
-Uncalibrated configurations: R4, VC, VC without virtual cameras and GPSFM
-(there is no track re-solve without a calibration).
+Uncalibrated configurations: R4, VC, VC without virtual cameras, VC with its
+collinear triplets left out of the averaging, and GPSFM (there is no track
+re-solve without a calibration).
 
 Inputs: the synthetic line / kitti / mixed scenes over several seeds
 (calibrated and uncalibrated), real KITTI sub-sequences (calibrated; SIFT
@@ -35,12 +38,14 @@ from .kitti import PAPER_06, read_snippet, subsequence_input, subsequences
 from .synthetic import prepare
 
 SCENES = ("line", "kitti", "mixed")
-# label: (method, virtual cameras, GESFM's essential constraints)
-METHODS = {"R4": ("r4", "auto", "spectral"), "VC": ("vc", "on", "spectral"),
-           "VC, no virtual cameras": ("vc", "off", "spectral")}
-CALIBRATED = {**METHODS, "VC, eq. 8": ("vc", "on", "eq8"),
-              "GESFM": ("gesfm", "auto", "spectral"), "GESFM, eq. 8": ("gesfm", "auto", "eq8")}
-UNCALIBRATED = {**METHODS, "GPSFM": ("gpsfm", "auto", "spectral")}
+# label: (method, virtual cameras, GESFM's essential constraints, collinear triplets averaged too)
+METHODS = {"R4": ("r4", "auto", "spectral", "auto"), "VC": ("vc", "on", "spectral", "auto"),
+           "VC, no virtual cameras": ("vc", "off", "spectral", "auto")}
+CALIBRATED = {**METHODS, "VC, collinear triplets averaged": ("vc", "on", "spectral", "on"),
+              "VC, eq. 8": ("vc", "on", "eq8", "auto"),
+              "GESFM": ("gesfm", "auto", "spectral", "auto"), "GESFM, eq. 8": ("gesfm", "auto", "eq8", "auto")}
+UNCALIBRATED = {**METHODS, "VC, collinear triplets not averaged": ("vc", "on", "spectral", "off"),
+                "GPSFM": ("gpsfm", "auto", "spectral", "auto")}
 METRICS = ("position_error_before_ba", "position_error", "reprojection_px_before_ba", "reprojection_px",
            "registered_fraction", "seconds", "seconds_before_ba")
 
@@ -48,12 +53,12 @@ METRICS = ("position_error_before_ba", "position_error", "reprojection_px_before
 def configurations(calibrated: bool) -> list[tuple[str, PipelineOptions]]:
     """(label, options) of every configuration for calibrated or uncalibrated input."""
     out = []
-    for label, (method, virtual, constraints) in (CALIBRATED if calibrated else UNCALIBRATED).items():
+    for label, (method, virtual, constraints, collinear) in (CALIBRATED if calibrated else UNCALIBRATED).items():
         for step in REFINE_STEPS if calibrated else ("none",):
             options = PipelineOptions(method=method, intrinsics=Intrinsics("auto" if calibrated else "none"))
             averaging = replace(options.solver.averaging, essential_constraints=constraints)
             options = replace(options, solver=replace(options.solver, virtual_cameras=virtual, refine=step,
-                                                      averaging=averaging))
+                                                      averaging=averaging, average_collinear_triplets=collinear))
             out.append((f"{label}, refine {step}" if calibrated else label, options))
     return out
 
@@ -120,10 +125,12 @@ def _against_no_virtual_cameras(label: str, runs: list[dict[str, dict]]) -> dict
     and on how many higher, than that of the same configuration without them, per metric. A median and a
     spread over seeds hide the pairing that the seeds give: the same input, with and without. Errors within
     TIE of each other count as neither (the track re-solve lands both on the same centres to 1e-6)."""
-    with_virtual = (label == "VC" or label.startswith("VC, ")) and "no virtual cameras" not in label
+    with_virtual = (label == "VC" or label.startswith("VC, ")) and "no virtual cameras" not in label and "eq. 8" not in label
     if not with_virtual:
         return {}
-    twin = "VC, no virtual cameras" + label[2:]
+    step = label[label.index(", refine"):] if ", refine" in label else ""
+    twin = "VC, no virtual cameras" + step  # the same refinement step; how collinear triplets are averaged does
+    # not arise without virtual cameras
     out = {}
     for k in PAIRED:
         pairs = [(r[label].get(k, np.nan), r[twin].get(k, np.nan)) for r in runs if twin in r]

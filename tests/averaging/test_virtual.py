@@ -89,3 +89,34 @@ def test_reprojected_match_lies_on_the_triplets_cameras(rng):
     s = np.linalg.svd((skew(y) @ P).reshape(V, 9, 4), compute_uv=False)
     assert np.all(s[:, 3] < 1e-10 * s[:, 0])  # one point X' is seen at y in all three images
     assert np.all(np.abs(y[..., 2] - 1) < 1e-12) and np.abs(y - noisy).max() < 0.05
+
+
+@pytest.mark.parametrize("calibrated", [True, False])
+def test_collinear_triplets_with_virtual_cameras_are_averaged_only_through_them_where_calibrated(calibrated):
+    """Calibrated, a collinear triplet with a virtual camera is recovered and stitched but not averaged
+    itself (on the rank-6 sets its third eigenvalue pair is noise); uncalibrated, and with "on", it is.
+    Noise-free, the paper's chain recovers the line exactly either way."""
+    from core.evaluate import pose_errors
+    from core.solver import SolverOptions, averages_collinear_triplets
+    from tests.helpers import mean_baseline, solve_scene, true_reprojection_error
+
+    options = SolverOptions(refine="none", virtual_cameras="on")
+    assert averages_collinear_triplets(options, calibrated) is not calibrated
+    assert averages_collinear_triplets(SolverOptions(average_collinear_triplets="on"), True)
+    with pytest.raises(ValueError, match="averaging collinear triplets"):
+        SolverOptions(average_collinear_triplets="yes")
+    scene, graph, tracks, cover, avg, models = solve_scene("line", "vc", calibrated, n=8, options=options)
+    v = avg.virtual
+    real = np.all(avg.triplets < graph.n_images, axis=1)
+    assert v is not None and v.n == real.sum() == avg.collinear.sum()  # every triplet of a line is collinear
+    assert np.array_equal(avg.averaged, ~real if calibrated else np.ones(len(real), bool))
+    assert avg.recover.all()  # all of them are still recovered and stitched
+    assert len(avg.result.triplet_residual) == avg.averaged.sum()
+    assert avg.result.converged
+    model = models[0]
+    assert model.n_registered == 8
+    if calibrated:
+        e = pose_errors(model.R, model.C, model.registered, scene.R, scene.C)
+        assert e.mean_position / mean_baseline(scene) < 1e-8 and e.mean_rotation < 1e-8
+    else:
+        assert true_reprojection_error(scene, model) < 1e-6
