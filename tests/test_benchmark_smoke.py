@@ -80,10 +80,11 @@ def test_ablation_runs_every_configuration(tmp_path):
     out = bench("ablation", "--scenes", "line", "--seeds", 0, "--cameras", 8, "--no-ba", "--out", tmp_path)
     r = json.loads((tmp_path / "results.json").read_text())
     cal = [row["configuration"] for row in r["calibrated"]]
-    assert len(cal) == 21 and "VC, no virtual cameras, refine none" in cal and "GESFM, refine tracks" in cal
+    assert len(cal) == 24 and "VC, no virtual cameras, refine none" in cal and "GESFM, refine tracks" in cal
     assert "VC, eq. 8, refine none" in cal and "GESFM, eq. 8, refine none" in cal
     assert "VC, collinear triplets averaged, refine none" in cal
     assert [row["configuration"] for row in r["uncalibrated"]] == ["R4", "VC", "VC, no virtual cameras",
+                                                                    "measured tensors, not averaged",
                                                                     "VC, collinear triplets not averaged", "GPSFM"]
     vc = {row["configuration"]: row for row in r["calibrated"]}
     assert vc["VC, refine none"]["runs"] == 1 and vc["VC, refine none"]["cameras_from"] == "stitched"
@@ -92,6 +93,7 @@ def test_ablation_runs_every_configuration(tmp_path):
     assert vc["VC, refine none"]["position_error_before_ba_lower_with_virtual"].endswith(", of 1")
     assert "position_error_before_ba_lower_with_virtual" not in vc["VC, no virtual cameras, refine none"]
     assert "position_error_before_ba_lower_with_virtual" not in vc["R4, refine none"]
+    assert "position_error_before_ba_lower_with_virtual" not in vc["measured tensors, not averaged, refine none"]
     assert vc["VC, collinear triplets averaged, refine none"]["position_error_before_ba_lower_with_virtual"].endswith(", of 1")
     uncal = {row["configuration"]: row for row in r["uncalibrated"]}
     assert uncal["VC"]["reprojection_px_before_ba_lower_with_virtual"].endswith(", of 1")

@@ -58,7 +58,7 @@ class AveragingOptions:
     """
 
     data_weight: float = 0.01
-    max_iterations: int = 500
+    max_iterations: int = 500  # 0: no averaging, the measured blocks as they are (the ablation's baseline)
     min_iterations: int = 5
     tolerance: float = 1e-5  # relative primal and dual residuals
     irls: bool = False  # reweight triplets by 1 / ||X_k - F_hat_k|| against outlier tensors
@@ -192,6 +192,10 @@ def average(F_hat: PairBlocks, triplets: np.ndarray, method: str,
         # one fixed metric, relative to each block's starting norm: a short baseline's small block
         # would otherwise yield its direction to the others'
         block_weights = 1.0 / scales[tp] ** 2
+    if options.max_iterations == 0:
+        zero = np.zeros(m)
+        return AveragingResult(F_hat.copy(target.copy()), 0, True, weights=np.ones(m), triplet_residual=zero,
+                               triplet_distance=zero, essential_constraints=("eq8" if scaled else "spectral") if method == "gesfm" else None)
     project = _projection(method, scaled, Fk, collinear, block_weights)
     Y = target.copy()
     G = np.zeros((m, 9, 9))

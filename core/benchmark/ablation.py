@@ -8,6 +8,8 @@ through the paper's chain alone (`--refine none`: averaged tensors -> cameras
 per triplet -> stitching) and with the refinement steps added one at a time
 (`rotations`: measured pair rotations and rotation averaging; `tracks`: also
 the centre re-solve from all tracks, the default).
+Both also run VC's cover on the measured tensors, not averaged (each block
+held at its measurement), which is what the averaging itself adds to.
 Uncalibrated configurations: R4, VC, VC without virtual cameras, VC with its
 collinear triplets left out of the averaging, and GPSFM (there is no track
 re-solve without a calibration).
@@ -38,14 +40,18 @@ from .kitti import PAPER_06, read_snippet, subsequence_input, subsequences
 from .synthetic import prepare
 
 SCENES = ("line", "kitti", "mixed")
-# label: (method, virtual cameras, GESFM's essential constraints, collinear triplets averaged too)
-METHODS = {"R4": ("r4", "auto", "spectral", "auto"), "VC": ("vc", "on", "spectral", "auto"),
-           "VC, no virtual cameras": ("vc", "off", "spectral", "auto")}
-CALIBRATED = {**METHODS, "VC, collinear triplets averaged": ("vc", "on", "spectral", "on"),
-              "VC, eq. 8": ("vc", "on", "eq8", "auto"),
-              "GESFM": ("gesfm", "auto", "spectral", "auto"), "GESFM, eq. 8": ("gesfm", "auto", "eq8", "auto")}
-UNCALIBRATED = {**METHODS, "VC, collinear triplets not averaged": ("vc", "on", "spectral", "off"),
-                "GPSFM": ("gpsfm", "auto", "spectral", "auto")}
+# label: (method, virtual cameras, GESFM's essential constraints, collinear triplets averaged too, ADMM iteration cap)
+VC = ("vc", "on", "spectral", "auto", None)
+METHODS = {"R4": ("r4", "auto", "spectral", "auto", None), "VC": VC,
+           "VC, no virtual cameras": ("vc", "off", "spectral", "auto", None),
+           # no ADMM iteration: the recovery and stitching of VC's cover on the measured blocks, which is what
+           # the averaging is measured against
+           "measured tensors, not averaged": ("vc", "off", "spectral", "auto", 0)}
+CALIBRATED = {**METHODS, "VC, collinear triplets averaged": ("vc", "on", "spectral", "on", None),
+              "VC, eq. 8": ("vc", "on", "eq8", "auto", None),
+              "GESFM": ("gesfm", "auto", "spectral", "auto", None), "GESFM, eq. 8": ("gesfm", "auto", "eq8", "auto", None)}
+UNCALIBRATED = {**METHODS, "VC, collinear triplets not averaged": ("vc", "on", "spectral", "off", None),
+                "GPSFM": ("gpsfm", "auto", "spectral", "auto", None)}
 METRICS = ("position_error_before_ba", "position_error", "reprojection_px_before_ba", "reprojection_px",
            "registered_fraction", "seconds", "seconds_before_ba")
 
@@ -53,10 +59,11 @@ METRICS = ("position_error_before_ba", "position_error", "reprojection_px_before
 def configurations(calibrated: bool) -> list[tuple[str, PipelineOptions]]:
     """(label, options) of every configuration for calibrated or uncalibrated input."""
     out = []
-    for label, (method, virtual, constraints, collinear) in (CALIBRATED if calibrated else UNCALIBRATED).items():
+    for label, (method, virtual, constraints, collinear, cap) in (CALIBRATED if calibrated else UNCALIBRATED).items():
         for step in REFINE_STEPS if calibrated else ("none",):
             options = PipelineOptions(method=method, intrinsics=Intrinsics("auto" if calibrated else "none"))
-            averaging = replace(options.solver.averaging, essential_constraints=constraints)
+            averaging = replace(options.solver.averaging, essential_constraints=constraints,
+                                max_iterations=options.solver.averaging.max_iterations if cap is None else cap)
             options = replace(options, solver=replace(options.solver, virtual_cameras=virtual, refine=step,
                                                       averaging=averaging, average_collinear_triplets=collinear))
             out.append((f"{label}, refine {step}" if calibrated else label, options))

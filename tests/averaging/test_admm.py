@@ -171,3 +171,13 @@ def test_averaging_that_hits_its_cap_says_so_in_the_log(caplog):
         avg = average_tensors(g, cover, None, options)
     assert not avg.result.converged
     assert any("stopped at its cap of 3 iterations without converging" in r.getMessage() for r in caplog.records)
+
+
+def test_no_iterations_leave_the_measured_blocks_as_they_are():
+    """max_iterations=0 is the ablation's baseline: the cover's triplets on the measured tensors, not averaged."""
+    B, tri = blocks_and_triplets("random", True, 0.5)
+    r = average(B, tri, "gesfm", AveragingOptions(max_iterations=0))
+    assert r.iterations == 0 and r.converged and np.array_equal(r.Y.blocks, B.blocks)
+    assert np.array_equal(r.triplet_residual, np.zeros(len(tri)))
+    moved = average(B, tri, "gesfm")  # while the averaging itself moves them
+    assert np.max(np.linalg.norm(moved.Y.blocks - B.blocks, axis=(1, 2))) > 1e-4
