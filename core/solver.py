@@ -101,8 +101,10 @@ def averages_collinear_triplets(options: SolverOptions, calibrated: bool) -> boo
     the same pairs in general position, which is what the paper adds them
     for. Calibrated, leaving it out of the averaging (it is still recovered
     from all its 3-view matches and stitched) lowered the error of the
-    paper's chain on 17 of 18 synthetic runs (line, KITTI-like, mixed; seeds
-    0 to 5) and left real KITTI 06 level. Uncalibrated, the collinearity test
+    paper's chain on 26 of 36 synthetic runs (line, KITTI-like, mixed; seeds
+    0 to 11, of which 0 to 5 chose it) and on 11 of the 17 real KITTI 06
+    sub-sequences, and cut the ADMM's iterations (92 to 10 at 20 cameras).
+    Uncalibrated, the collinearity test
     runs on F through guessed intrinsics and flags triplets that are far
     from a line (607 of Sphinx's 715): leaving those out lost constraints
     that the averaging needs (Sphinx's track file went from 0.43 to 0.65 px
