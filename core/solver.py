@@ -68,6 +68,8 @@ class SolverOptions:
             object.__setattr__(self, "virtual_cameras", "on" if self.virtual_cameras else "off")
         if self.virtual_cameras not in VIRTUAL_CAMERAS:
             raise ValueError(f"unknown virtual camera setting {self.virtual_cameras!r}: one of {', '.join(VIRTUAL_CAMERAS)}")
+        if isinstance(self.average_collinear_triplets, bool):  # projects saved when it was a flag (True: averaged)
+            object.__setattr__(self, "average_collinear_triplets", "on" if self.average_collinear_triplets else "off")
         if self.average_collinear_triplets not in AVERAGE_COLLINEAR:
             raise ValueError(f"unknown setting for averaging collinear triplets {self.average_collinear_triplets!r}: "
                              f"one of {', '.join(AVERAGE_COLLINEAR)}")

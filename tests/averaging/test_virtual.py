@@ -103,6 +103,7 @@ def test_collinear_triplets_with_virtual_cameras_are_averaged_only_through_them_
     options = SolverOptions(refine="none", virtual_cameras="on")
     assert averages_collinear_triplets(options, calibrated) is not calibrated
     assert averages_collinear_triplets(SolverOptions(average_collinear_triplets="on"), True)
+    assert SolverOptions(average_collinear_triplets=True).average_collinear_triplets == "on"  # projects saved with the flag
     with pytest.raises(ValueError, match="averaging collinear triplets"):
         SolverOptions(average_collinear_triplets="yes")
     scene, graph, tracks, cover, avg, models = solve_scene("line", "vc", calibrated, n=8, options=options)
