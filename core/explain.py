@@ -19,7 +19,7 @@ from . import pipeline
 from .evaluate import align_similarity
 from .geometry import camera_centre, homogeneous, rotation_angle_deg, skew
 from .graph.collinearity import triplet_epipoles
-from .graph.triplet_graph import triplets_sharing_a_pair
+from .graph.triplet_graph import triplet_keys, triplets_sharing_a_pair
 from .nview import PairBlocks
 from .solver import virtual_camera_matches
 from .tracks import triplet_correspondences
@@ -184,8 +184,7 @@ def triplet_averaging_residuals(result) -> np.ndarray:
     if res is None or len(averaged) == 0 or len(c.triplets) == 0:
         return out
     n = max(int(averaged.max()), int(c.triplets.max())) + 1
-    key = lambda t: (t[:, 0].astype(np.int64) * n + t[:, 1]) * n + t[:, 2]  # noqa: E731
-    ka, kc = key(np.sort(averaged, axis=1)), key(np.sort(c.triplets, axis=1))
+    ka, kc = triplet_keys(np.sort(averaged, axis=1), n), triplet_keys(np.sort(c.triplets, axis=1), n)
     order = np.argsort(ka)
     pos = np.minimum(np.searchsorted(ka[order], kc), len(ka) - 1)
     hit = ka[order][pos] == kc

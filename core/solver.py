@@ -20,6 +20,7 @@ from .errors import Cancelled, InputError, ReconstructionError
 from .geometry import normalised_points, projection_from_pose, unit_frobenius
 from .graph.collinearity import triplet_epipoles
 from .graph.cover import CoverOptions, TripletCover, measure_triplets, spanning_tree_union, triangles
+from .graph.triplet_graph import triplets_in
 from .methods import METHODS, R4, VC
 from .model import Model
 from .nview import PairBlocks, hartley_normalisers, normalise_blocks
@@ -308,7 +309,7 @@ def average_tensors(graph: ViewGraph, cover: TripletCover, virtual: VirtualCamer
         n_total = graph.n_images + virtual.n
         blocks = PairBlocks(n_total, np.concatenate([real.pairs, virtual.pairs]), np.concatenate([real.blocks, virtual.blocks]))
         if not averages_collinear_triplets(options, calibrated):
-            averaged = ~(collinear & _rows_in(np.sort(triplets, axis=1), virtual.triplet, n_total))
+            averaged = ~(collinear & triplets_in(np.sort(triplets, axis=1), virtual.triplet, n_total))
         vt = virtual.triplets()
         triplets = np.concatenate([triplets, vt])
         collinear = np.concatenate([collinear, np.zeros(len(vt), bool)])
@@ -323,12 +324,6 @@ def average_tensors(graph: ViewGraph, cover: TripletCover, virtual: VirtualCamer
                     "%.1e, tolerance %.0e): the averaged tensors may still be moving", setting, res.iterations,
                     res.primal[-1], res.dual[-1], options.averaging.tolerance)
     return Averaged(setting, calibrated, N, blocks, np.sort(triplets, axis=1), collinear, recover, res, virtual, averaged)
-
-
-def _rows_in(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
-    """(len(a),) bool: whether each row of a (sorted triplets of ids below n) is a row of b."""
-    key = lambda t: (t[:, 0].astype(np.int64) * n + t[:, 1]) * n + t[:, 2]  # noqa: E731
-    return np.isin(key(a), key(np.sort(b, axis=1)))
 
 
 def recover_models(graph: ViewGraph, tracks: Tracks, avg: Averaged, options: SolverOptions = SolverOptions(),

@@ -32,7 +32,7 @@ from ..methods import METHODS
 from ..nview import PairBlocks, hartley_normalisers, normalise_blocks
 from ..viewgraph import ViewGraph
 from .collinearity import angle_cos, epipole_ratio, pseudo_intrinsics, triplet_epipoles
-from .triplet_graph import triplet_adjacency
+from .triplet_graph import triplet_adjacency, triplets_in
 
 
 
@@ -430,15 +430,7 @@ def build_cover(graph: ViewGraph, method: str, options: CoverOptions = CoverOpti
     if len(allt) == 0:
         return _empty(graph, method, options, graph.pairs[cand_edges])
 
-    def member(a, b):
-        if len(b) == 0:
-            return np.zeros(len(a), bool)
-        ka = a[:, 0] * n * n + a[:, 1] * n + a[:, 2]
-        kb = np.sort(b[:, 0] * n * n + b[:, 1] * n + b[:, 2])
-        p = np.minimum(np.searchsorted(kb, ka), len(kb) - 1)
-        return kb[p] == ka
-
-    in_seq, in_cand = member(allt, seq), member(allt, cand)
+    in_seq, in_cand = triplets_in(allt, seq, n), triplets_in(allt, cand, n)
     source = ["sequence" if s else "tree union" if c else "full cover" for s, c in zip(in_seq, in_cand)]
     if progress:
         progress(0.2, f"{len(cand)} candidate triplets, {len(allt)} in the full cover")

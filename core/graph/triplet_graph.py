@@ -8,6 +8,17 @@ from __future__ import annotations
 import numpy as np
 
 
+def triplet_keys(triplets: np.ndarray, n: int) -> np.ndarray:
+    """One int64 per sorted triplet of ids below n: for membership tests and lookups between triplet lists."""
+    t = np.asarray(triplets, np.int64).reshape(-1, 3)
+    return (t[:, 0] * n + t[:, 1]) * n + t[:, 2]
+
+
+def triplets_in(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
+    """(len(a),) bool: whether each sorted triplet of a is also one of b (sorted too), ids below n."""
+    return np.isin(triplet_keys(a, n), triplet_keys(b, n))
+
+
 def triplet_adjacency(triplets: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Edges (u, v) between triplets that share a pair (two cameras).
 
