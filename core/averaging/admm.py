@@ -192,10 +192,11 @@ def average(F_hat: PairBlocks, triplets: np.ndarray, method: str,
         # one fixed metric, relative to each block's starting norm: a short baseline's small block
         # would otherwise yield its direction to the others'
         block_weights = 1.0 / scales[tp] ** 2
+    used_set = ("eq8" if scaled else "spectral") if method == "gesfm" else None
     if options.max_iterations == 0:
         zero = np.zeros(m)
         return AveragingResult(F_hat.copy(target.copy()), 0, True, weights=np.ones(m), triplet_residual=zero,
-                               triplet_distance=zero, essential_constraints=("eq8" if scaled else "spectral") if method == "gesfm" else None)
+                               triplet_distance=zero, essential_constraints=used_set)
     project = _projection(method, scaled, Fk, collinear, block_weights)
     Y = target.copy()
     G = np.zeros((m, 9, 9))
@@ -247,5 +248,4 @@ def average(F_hat: PairBlocks, triplets: np.ndarray, method: str,
     Yk = assemble_triplets(Y, tp)
     res = _distance(Yk, Fk, fk_norm, scaled)
     dist = _distance(X, Fk, fk_norm, scaled)
-    used_set = ("eq8" if scaled else "spectral") if method == "gesfm" else None
     return AveragingResult(F_hat.copy(Y), it, converged, primal, dual, w, res, dist, used_set)
