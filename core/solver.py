@@ -131,7 +131,7 @@ class Averaged:
     recover: np.ndarray  # (t,) used for recovery and stitching
     result: AveragingResult  # its per-triplet arrays follow triplets[averaged]
     virtual: VirtualCameras | None = None
-    averaged: np.ndarray | None = None  # (t,) averaged by the ADMM (None: all)
+    averaged: np.ndarray | None = None  # (t,) averaged by the ADMM (None: all, as in results saved before it)
 
     def __post_init__(self):
         if self.averaged is None:
