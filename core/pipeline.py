@@ -24,6 +24,7 @@ import numpy as np
 from . import __version__
 from .averaging.admm import AveragingOptions, AveragingResult
 from .averaging.virtual import VirtualCameras
+from .batched import set_threads
 from .errors import Cancelled, InputError, ReconstructionError
 from .frontend.database import read_database
 from .frontend.features import FeatureOptions
@@ -836,6 +837,7 @@ def run(path: str | Path, options: PipelineOptions = PipelineOptions(), progress
     `refine_with` replaces `refine`, with its arguments (the GUI runs BA in a child process that Cancel stops).
     """
     t_start = time.perf_counter()
+    set_threads(options.frontend.threads)  # the averaging's batches too (`core.batched`)
     r = _Run(Path(path), options, None, cancel, cache, refine_with or refine)
     first = RUN_STAGES.index(start) if previous is not None and start is not None else 0
     last = RUN_STAGES.index(stop_after) if stop_after is not None else len(STAGE_TABLE) - 1

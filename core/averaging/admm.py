@@ -28,6 +28,7 @@ import scipy.sparse as sp
 from scipy.sparse import csr_matrix
 from scipy.sparse.linalg import lsqr
 
+from ..batched import split_map
 from ..nview import PairBlocks, assemble_triplets, triplet_upper_blocks
 from .projections import (PROJECTIONS, project_consistent_essential, project_essential_blocks, triangle_norms,
                           triplet_rotations)
@@ -114,7 +115,8 @@ def _projection(method: str, eq8: bool, Fk: np.ndarray, collinear: np.ndarray | 
     synthetic kitti scene (seed 0, the paper's chain) from 0.036 to 0.076 m.
     `block_weights` (m, 3) weigh the blocks in the consistent fit.
     """
-    spectral = PROJECTIONS[SETTINGS[method][0]]
+    one_by_one = PROJECTIONS[SETTINGS[method][0]]
+    spectral = lambda Z: split_map(one_by_one, Z)  # noqa: E731 - each triplet on its own: over threads
     if not eq8:
         return spectral
     col = np.zeros(len(Fk), bool) if collinear is None else np.asarray(collinear, bool)

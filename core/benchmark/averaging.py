@@ -14,6 +14,7 @@ cover and the import of the modules are timed apart.
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -109,13 +110,18 @@ def add_parser(sub):
     p.add_argument("--modes", nargs="+", default=["calibrated", "uncalibrated"], choices=["calibrated", "uncalibrated"])
     p.add_argument("--repeats", type=int, default=3, help="timing repeats; the table shows medians")
     p.add_argument("--json", help="also write every number to this file")
+    p.add_argument("--threads", type=int, default=0, help="threads for the averaging's batches (default: all cores)")
     p.set_defaults(func=main)
     return p
 
 
 def main(a) -> int:
+    from ..batched import set_threads, threads
+
+    set_threads(a.threads if a.threads > 0 else (os.cpu_count() or 1))
     rows = []
-    print(f"importing the solver: {import_seconds():.2f} s (median of 3 fresh interpreters; not in the table)\n")
+    print(f"importing the solver: {import_seconds():.2f} s (median of 3 fresh interpreters; not in the table); "
+          f"{threads()} thread(s) for the averaging's batches\n")
     print("| mode | method | n | triplets | virtual | ADMM iters | cover s | virtual cams s | ADMM s | recovery s "
           "(triplets / stitching / models) | avg+rec s | registered | error before BA |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
@@ -128,7 +134,7 @@ def main(a) -> int:
                 med = {k: float(np.median([r["time_s"][k] for r in runs])) for k in runs[0]["time_s"]}
                 total = float(np.median([r["time_s"]["virtual"] + r["time_s"]["admm"] + r["time_s"]["recovery"]
                                          for r in runs]))
-                r = dict(runs[0], time_s_median=med, averaging_and_recovery_s=total, repeats=a.repeats)
+                r = dict(runs[0], time_s_median=med, averaging_and_recovery_s=total, repeats=a.repeats, threads=threads())
                 rows.append(r)
                 if calibrated:
                     e = r["mean_position_error_m"]

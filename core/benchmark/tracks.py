@@ -12,7 +12,9 @@ and Euclidean BA is reported too, over all observations.
 
 from __future__ import annotations
 
+import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -40,10 +42,11 @@ COLUMNS = [("dataset", "dataset", 0), ("method", "method", 0), ("images", "image
            ("seconds", "time (s)", 2), ("paper_s", "paper time (s)", 2), ("repeats", "repeats", 0)]
 
 
-def run_file(path: Path, method: str, repeats: int) -> dict:
+def run_file(path: Path, method: str, repeats: int, threads: int = 1) -> dict:
     from .. import pipeline
 
     options = with_method(PipelineOptions(), method)
+    options = replace(options, frontend=replace(options.frontend, threads=threads))
     times, row = [], {}
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -75,6 +78,8 @@ def add_parser(sub):
     p.add_argument("paths", nargs="+", help="folders of .mat files, or .mat files")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default="benchmark-tracks")
+    p.add_argument("--threads", type=int, default=0, help="threads for the averaging's batches (default: all cores, "
+                   "as linea reconstruct)")
     p.set_defaults(func=main)
 
 
@@ -85,6 +90,8 @@ def main(a) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
+    threads = a.threads if a.threads > 0 else (os.cpu_count() or 1)
+    print(f"threads: {threads}", flush=True)
     for f in files:
         name = f.stem
         inputs = load_input(f, PipelineOptions())
@@ -92,8 +99,8 @@ def main(a) -> int:
         methods = ["vc", "gpsfm"] + (["r4"] if auto == "r4" else [])
         paper = PAPER_TABLE_12.get(name)
         for m in methods:
-            r = run_file(f, m, a.repeats)
-            r.update({"dataset": name, "method": {"vc": "Linea VC", "r4": "Linea R4", "gpsfm": "Linea GPSFM"}[m]})
+            r = run_file(f, m, a.repeats, threads)
+            r.update({"dataset": name, "threads": threads, "method": {"vc": "Linea VC", "r4": "Linea R4", "gpsfm": "Linea GPSFM"}[m]})
             if paper:
                 r["paper_px"] = paper[0] if m in ("vc", "r4") else paper[1]
                 r["paper_s"] = paper[2] if m in ("vc", "r4") else paper[3]
