@@ -46,8 +46,9 @@ from .nview import PairBlocks
 from .progress import Progress, StageEvent, for_stage
 from .recovery.triangulate import to_euclidean, triangulate
 from .refine.euclidean import bundle_adjust, shares_intrinsics
-from .refine.filtering import (MAX_PAIR_DISAGREEMENT_DEG, MIN_MODEL_CAMERAS, abnormal_cameras, all_observation_errors,
-                               cameras_against_pairs, clean, drop_weak_cameras, min_observations, unregister)
+from .refine.filtering import (MAX_PAIR_DISAGREEMENT_DEG, MIN_MODEL_CAMERAS, MISFIT_FACTOR, MISFIT_MIN_PX,
+                               abnormal_cameras, all_observation_errors, cameras_against_pairs, clean, drop_weak_cameras,
+                               min_observations, misfit_cameras, unregister)
 from .refine.projective import ProjectiveBAOptions, projective_bundle_adjust
 from .refine.resection import register_remaining
 from .refine.selfcalib import metric_upgrade
@@ -470,6 +471,13 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
         if not m.metric:
             m = _upgrade(m, options, cancel, _span(progress, at(0.0), at(upgraded), f"{name}: metric upgrade"),
                          None if inputs is None else inputs.tracks)
+            misfit = m.info["metric_upgrade"].get("misfit", [])
+            if misfit:
+                notes.append(f"{name}: {len(misfit)} camera(s) do not fit their points after the projective bundle "
+                             f"adjustment (median error over {MISFIT_FACTOR:g} times the model's and "
+                             f"{MISFIT_MIN_PX:g} px) and are left out of the self-calibration, for the resection to "
+                             "place again: " + ", ".join(misfit[:8]) + (" ..." if len(misfit) > 8 else ""))
+                log.warning("%s", notes[-1])
             unplaced = m.info["metric_upgrade"]["unplaced"]
             if unplaced:
                 notes.append(f"{name}: {unplaced} camera(s) are not registered: the self-calibration's plane at "
@@ -592,9 +600,14 @@ def _upgrade(m: Model, options: PipelineOptions, cancel, progress=None, input_tr
         if input_tracks is not None:
             projective = replace(m, P=P, points=to_euclidean(X))
             projective_ba["mean_error_all_observations_px"] = all_observation_errors(projective, input_tracks).mean
-    up = metric_upgrade(P, m.sizes, X, tracks=m.tracks, cancel=cancel, progress=None if progress is None else
+    # a camera the projective BA could not fit would pull the plane at infinity: it waits for the resection
+    misfit = misfit_cameras(P, m.tracks, to_euclidean(X), m.registered)
+    if np.count_nonzero(m.registered & ~misfit) < MIN_MODEL_CAMERAS:  # too few would be left: the upgrade decides
+        misfit[:] = False
+    P_up = np.where(misfit[:, None, None], np.nan, P)
+    up = metric_upgrade(P_up, m.sizes, X, tracks=m.tracks, cancel=cancel, progress=None if progress is None else
                         lambda f, msg="": progress((0.6 if options.bundle_adjustment else 0.0) + 0.4 * f, msg))
-    reg = m.registered & up.registered
+    reg = m.registered & up.registered & ~misfit
     K = up.K_pinhole if up.K_pinhole is not None else up.K
     Pm = np.full_like(P, np.nan)
     Pm[reg] = projection_from_pose(K[reg], up.R[reg], up.C[reg])
@@ -604,6 +617,7 @@ def _upgrade(m: Model, options: PipelineOptions, cancel, progress=None, input_tr
     t = m.tracks.select(good)
     colors = None if m.colors is None else m.colors[good]
     focal = {"focal_px": float(np.median(K[reg, 0, 0])), "unplaced": int(up.info.get("unplaced", 0)),
+             "misfit": [m.names[i] for i in np.flatnonzero(misfit)],
              "focal_std_rel": up.info.get("focal_std_rel"), "focal_at_bound": bool(up.info.get("focal_at_bound", False))}
     info = dict(m.info, metric_upgrade=focal, projective_ba=projective_ba)
     return Model(m.names, m.sizes, reg, Pm, pts[good], t, K=K, R=up.R, C=up.C, colors=colors, metric=True, info=info)

@@ -184,6 +184,29 @@ def unregister(model: Model, cameras: np.ndarray) -> Model:
     return replace(model, registered=model.registered & ~cameras, P=P)
 
 
+# a camera whose observations' median error is above both of these does not fit its points: on Sphinx (70
+# images, uncalibrated, the ADMM stopped at 120 iterations) four cameras with 24 to 132 observations were
+# left at 1.8 to 3.7 px after the projective BA, where the model's median was 0.21 px and no other camera's
+# passed 0.46 px (2.2 times), and they alone turned the self-calibration's focal length from 2314 px to 13 px
+MISFIT_FACTOR = 5.0  # times the median over all of the model's observations
+MISFIT_MIN_PX = 1.0
+
+
+def misfit_cameras(P: np.ndarray, t: Tracks, X: np.ndarray, registered: np.ndarray) -> np.ndarray:
+    """(n,) the registered cameras whose median reprojection error is over MISFIT_FACTOR times the model's
+    median and over MISFIT_MIN_PX: cameras that bundle adjustment left in a wrong place."""
+    e = pixel_errors(P, t, X)
+    seen = registered[t.image] & np.isfinite(e)
+    out = np.zeros(len(P), bool)
+    if not seen.any():
+        return out
+    cams = np.unique(t.image[seen])
+    med = group_median(t.image[seen], e[seen][:, None], cams)[:, 0]
+    limit = max(MISFIT_FACTOR * float(np.median(e[seen])), MISFIT_MIN_PX)
+    out[cams[med > limit]] = True
+    return out
+
+
 # COLMAP's mapper filters images with abnormal camera parameters by these bounds (min_focal_length_ratio,
 # max_focal_length_ratio, max_extra_param): a focal length outside them, relative to the image's long side,
 # is no lens, and the model around it is degenerate (a self-calibration that collapsed to f ~ 0 still

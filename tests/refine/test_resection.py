@@ -98,3 +98,32 @@ def test_a_resected_image_takes_the_model_s_shared_camera():
     grown, added = register_remaining(model, graph, tracks)
     assert added == [2] and shares_intrinsics(grown)
     assert np.array_equal(grown.K[2], K[0])
+
+
+def test_a_camera_that_does_not_fit_its_points_waits_out_the_self_calibration_for_the_resection():
+    """A projective model with one camera in a wrong place: the upgrade of the others is exact, and the
+    resection places it again from their points."""
+    from core.refine.filtering import misfit_cameras
+
+    scene = make_scene(SceneOptions(layout="mixed", n_cameras=8, n_points=800, seed=0))
+    graph = measure(scene, MeasureOptions(calibrated=False, exact=True, seed=0))
+    tracks = build_tracks(graph)
+    rng = np.random.default_rng(0)
+    H = np.eye(4) + 0.3 * rng.normal(size=(4, 4))
+    P = scene.P @ H
+    others = np.ones(scene.n_cameras, bool)
+    others[3] = False
+    X = to_euclidean(triangulate(P, tracks, others)[0])  # the points of the seven right cameras
+    everyone = np.ones(scene.n_cameras, bool)
+    assert not misfit_cameras(P, tracks, X, everyone).any()
+    P[3] += 0.02 * np.linalg.norm(P[3]) * rng.normal(size=(3, 4))
+    assert np.flatnonzero(misfit_cameras(P, tracks, X, everyone)).tolist() == [3]
+    model = Model(list(graph.names), graph.sizes.copy(), everyone, P, X, tracks, metric=False)
+    inputs = Inputs("synthetic", Path("."), graph, tracks, "none")
+    out, notes = refine([model], PipelineOptions(bundle_adjustment=False), inputs=inputs)
+    m = out[0]
+    assert m.info["metric_upgrade"]["misfit"] == [graph.names[3]]
+    assert any("do not fit their points" in n for n in notes)
+    assert m.registered.all() and m.info["resected"] == [3]
+    np.testing.assert_allclose(m.K[:, 0, 0], scene.K[:, 0, 0], rtol=1e-6)  # the seven alone fix the focal length
+    assert m.mean_reprojection_error() < 1e-6
