@@ -473,10 +473,11 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
                          None if inputs is None else inputs.tracks)
             misfit = m.info["metric_upgrade"].get("misfit", [])
             if misfit:
-                notes.append(f"{name}: {len(misfit)} camera(s) do not fit their points after the projective bundle "
-                             f"adjustment (median error over {MISFIT_FACTOR:g} times the model's and "
-                             f"{MISFIT_MIN_PX:g} px) and are left out of the self-calibration, for the resection to "
-                             "place again: " + ", ".join(misfit[:8]) + (" ..." if len(misfit) > 8 else ""))
+                after = " after the projective bundle adjustment" if options.bundle_adjustment else ""
+                notes.append(f"{name}: {len(misfit)} camera(s) do not fit their points{after} (median error over "
+                             f"{MISFIT_FACTOR:g} times the model's and {MISFIT_MIN_PX:g} px) and are left out of the "
+                             "self-calibration, for the resection to place again: " + ", ".join(misfit[:8])
+                             + (" ..." if len(misfit) > 8 else ""))
                 log.warning("%s", notes[-1])
             unplaced = m.info["metric_upgrade"]["unplaced"]
             if unplaced:
@@ -600,7 +601,8 @@ def _upgrade(m: Model, options: PipelineOptions, cancel, progress=None, input_tr
         if input_tracks is not None:
             projective = replace(m, P=P, points=to_euclidean(X))
             projective_ba["mean_error_all_observations_px"] = all_observation_errors(projective, input_tracks).mean
-    # a camera the projective BA could not fit would pull the plane at infinity: it waits for the resection
+    # a camera that does not fit its points (the projective BA could not place it) would pull the plane at
+    # infinity: it waits for the resection
     misfit = misfit_cameras(P, m.tracks, to_euclidean(X), m.registered)
     if np.count_nonzero(m.registered & ~misfit) < MIN_MODEL_CAMERAS:  # too few would be left: the upgrade decides
         misfit[:] = False
