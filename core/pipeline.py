@@ -645,8 +645,8 @@ def focal_warning(m: Model) -> str | None:
                  f"({100 * (f['final_px'] / f['prior_px'] - 1):+.0f} %)")
         if m.info.get("self_calibrated"):
             return (f"{moved}, where the calibration stage's self-calibration had put it: the images pin it down "
-                    "poorly (a straight road is close to a critical motion); give --focal or --calibration for a "
-                    "metric result")
+                    "poorly (a straight road, or a ring of views at one height around an object, is close to a critical "
+                    "motion); give --focal or --calibration for a metric result")
         return f"{moved}, its prior: the EXIF or --focal value may be wrong for these images (a crop, a converter, a zoom)"
     up = m.info.get("metric_upgrade")
     if not up:
