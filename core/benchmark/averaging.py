@@ -134,7 +134,8 @@ def main(a) -> int:
                 med = {k: float(np.median([r["time_s"][k] for r in runs])) for k in runs[0]["time_s"]}
                 total = float(np.median([r["time_s"]["virtual"] + r["time_s"]["admm"] + r["time_s"]["recovery"]
                                          for r in runs]))
-                r = dict(runs[0], time_s_median=med, averaging_and_recovery_s=total, repeats=a.repeats, threads=threads())
+                r = dict(runs[0], time_s_median=med, averaging_and_recovery_s=total, repeats=a.repeats,
+                         threads=threads())
                 rows.append(r)
                 if calibrated:
                     e = r["mean_position_error_m"]

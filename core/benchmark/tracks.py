@@ -100,7 +100,8 @@ def main(a) -> int:
         paper = PAPER_TABLE_12.get(name)
         for m in methods:
             r = run_file(f, m, a.repeats, threads)
-            r.update({"dataset": name, "threads": threads, "method": {"vc": "Linea VC", "r4": "Linea R4", "gpsfm": "Linea GPSFM"}[m]})
+            label = {"vc": "Linea VC", "r4": "Linea R4", "gpsfm": "Linea GPSFM"}[m]
+            r.update({"dataset": name, "threads": threads, "method": label})
             if paper:
                 r["paper_px"] = paper[0] if m in ("vc", "r4") else paper[1]
                 r["paper_s"] = paper[2] if m in ("vc", "r4") else paper[3]
