@@ -5,6 +5,8 @@ is solved on its own, so the halves of a batch run on two cores and give
 exactly the result of the whole. The ADMM's projection (a 9x9 eigh per
 triplet and iteration) is most of its time: on Sphinx's 2536 triplets one
 call took 16.2 ms on one thread and 10.7 ms on two of this machine's cores.
+The triangulations' 4x4 eigh and SVD per point: 54 and 97 ms on one thread
+for 40000 points, 29 and 50 ms on two.
 `set_threads` follows the command line's `--threads`; below `MIN_CHUNK`
 matrices per thread the handover costs more than it saves.
 """

@@ -19,6 +19,7 @@ from itertools import permutations
 
 import numpy as np
 
+from .batched import split_map
 from .geometry import skew, vex
 
 _PERMS = np.array(list(permutations(range(3))))  # (6, 3)
@@ -158,8 +159,12 @@ def triangulate_two(P1: np.ndarray, P2: np.ndarray, x1: np.ndarray, x2: np.ndarr
         x2[:, 0:1] * P2[:, 2] - P2[:, 0], x2[:, 1:2] * P2[:, 2] - P2[:, 1],
     ], axis=1)
     A /= np.maximum(np.linalg.norm(A, axis=2, keepdims=True), 1e-300)
-    _, _, vt = np.linalg.svd(A)
-    return vt[:, -1]
+    return split_map(_null_vector, A)
+
+
+def _null_vector(A: np.ndarray) -> np.ndarray:
+    """The right singular vector of each A's smallest singular value."""
+    return np.linalg.svd(A)[2][:, -1]
 
 
 def solve_third_camera(Pa, Pb, Mc, B, owner, xa, xb, xc, n_triplets: int, robust_rounds: int = 3, tensor=None):

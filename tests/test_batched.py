@@ -42,3 +42,30 @@ def test_the_averaging_is_bitwise_the_same_on_one_thread_and_on_two():
     finally:
         batched.set_threads(before)
     assert one.iterations == two.iterations and np.array_equal(one.Y.blocks, two.Y.blocks)
+
+
+def test_the_triangulations_are_bitwise_the_same_on_one_thread_and_on_two():
+    from core.projective import triangulate_two
+    from core.recovery.triangulate import triangulate
+    from core.tracks import build_tracks
+
+    scene = make_scene(SceneOptions(layout="mixed", n_cameras=8, n_points=1500, seed=0))
+    g = measure(scene, MeasureOptions(noise_px=0.5, calibrated=True, seed=0))
+    tracks = build_tracks(g)
+    assert tracks.n_tracks > 2 * batched.MIN_CHUNK
+    first = np.flatnonzero(tracks.image == 0)
+    second = np.flatnonzero(tracks.image == 1)
+    common, a, b = np.intersect1d(tracks.track[first], tracks.track[second], return_indices=True)
+    x1 = np.c_[tracks.xy[first[a]], np.ones(len(a))]
+    x2 = np.c_[tracks.xy[second[b]], np.ones(len(b))]
+    P1, P2 = np.repeat(scene.P[:1], len(a), 0), np.repeat(scene.P[1:2], len(b), 0)
+    assert len(common) > 2 * batched.MIN_CHUNK
+    before = batched.threads()
+    try:
+        out = []
+        for t in (1, 2):
+            batched.set_threads(t)
+            out.append((triangulate(scene.P, tracks)[0], triangulate_two(P1, P2, x1, x2)))
+    finally:
+        batched.set_threads(before)
+    assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])

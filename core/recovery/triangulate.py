@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..batched import split_map
 from ..tracks import Tracks
 
 
@@ -33,10 +34,13 @@ def triangulate(P: np.ndarray, tracks: Tracks, registered: np.ndarray | None = N
     for lo in range(0, len(m), CHUNK):  # the normal matrices' sums, a bounded number of observations at a time
         obs = m[lo:lo + CHUNK]
         A += _normal_rows(Pn, tracks.image[obs], tracks.track[obs], tracks.xy[obs], N, tracks.n_tracks)
-    _, v = np.linalg.eigh(A.reshape(-1, 4, 4))
-    X = v[:, :, 0]
+    X = split_map(_smallest_eigenvector, A.reshape(-1, 4, 4))
     views = np.bincount(tracks.track[m], minlength=tracks.n_tracks)
     return X, views
+
+
+def _smallest_eigenvector(M: np.ndarray) -> np.ndarray:
+    return np.linalg.eigh(M)[1][:, :, 0]
 
 
 def _normal_rows(Pn: np.ndarray, img: np.ndarray, trk: np.ndarray, xy: np.ndarray, N: np.ndarray | None,
