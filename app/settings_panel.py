@@ -103,7 +103,7 @@ class SettingsPanel(QWidget):
         self.threads = QSpinBox(minimum=1, maximum=256, value=os.cpu_count() or 1)
         self.threads.setToolTip("Worker processes for feature extraction, matching and the self-calibration "
                                 "windows of a long uncalibrated input, and threads for the averaging's "
-                                "projections. Changes speed only, never the result.")
+                                "projections and the triangulations. Changes speed only, never the result.")
         self.min_inliers = QSpinBox(minimum=8, maximum=10000, value=fe.min_inliers)
         self.min_inliers.setToolTip("Fewest verified matches that make a pair an edge of the viewing graph.")
 

@@ -114,7 +114,8 @@ def _reconstruct_arguments(p):
     p.add_argument("--no-resection", action="store_true",
                    help="do not register the images that no triplet placed from the model's points")
     p.add_argument("--threads", type=int, default=0, help="worker processes for features, matching and a long uncalibrated input's calibration windows, "
-                   "and threads for the averaging's projections (0: all cores; the result does not depend on it)")
+                   "and threads for the averaging's projections and the triangulations (0: all cores; the result does not "
+                   "depend on it)")
     p.add_argument("--seed", type=int, default=0, help="random seed (RANSAC, sampling); the run is deterministic for a seed")
     p.add_argument("--angle-threshold", type=float, default=CoverOptions.angle_cos_threshold,
                    help="a triplet is collinear when max |cos| of its translation angles is at least this")
