@@ -131,12 +131,13 @@ def _options_from_args(a):
     from .frontend.features import FeatureOptions
     from .frontend.run import FrontendOptions
     from .graph.cover import CoverOptions
+    from .parallel import thread_count
     from .pipeline import Intrinsics, PipelineOptions
     from .solver import SolverOptions
 
     if a.overlap < 1:
         raise InputError("--overlap must be at least 1")
-    threads = a.threads if a.threads > 0 else (os.cpu_count() or 1)
+    threads = thread_count(a.threads)
     frontend = FrontendOptions(features=FeatureOptions(backend=a.features), pairing=a.pairing, overlap=a.overlap,
                                threads=threads)
     cover = CoverOptions(angle_cos_threshold=a.angle_threshold, epipole_threshold=a.epipole_threshold)

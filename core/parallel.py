@@ -66,6 +66,11 @@ def _single_threaded_children():
                 os.environ[k] = v
 
 
+def thread_count(requested: int) -> int:
+    """What a --threads value asks for: itself, or every core for 0 (the command lines' default)."""
+    return requested if requested > 0 else (os.cpu_count() or 1)
+
+
 def _check_cancel(cancel: CancelFlag | None):
     if cancel is not None and cancel():
         raise Cancelled("cancelled by the user")

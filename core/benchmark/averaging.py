@@ -14,7 +14,6 @@ cover and the import of the modules are timed apart.
 from __future__ import annotations
 
 import json
-import os
 import time
 
 import numpy as np
@@ -117,8 +116,9 @@ def add_parser(sub):
 
 def main(a) -> int:
     from ..batched import set_threads, threads
+    from ..parallel import thread_count
 
-    set_threads(a.threads if a.threads > 0 else (os.cpu_count() or 1))
+    set_threads(thread_count(a.threads))
     rows = []
     print(f"importing the solver: {import_seconds():.2f} s (median of 3 fresh interpreters; not in the table); "
           f"{threads()} thread(s) for the averaging's batches\n")

@@ -12,13 +12,13 @@ and Euclidean BA is reported too, over all observations.
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from ..parallel import thread_count
 from ..pipeline import PipelineOptions, load_input
 from ..solver import choose_method
 from .common import markdown_table, median, plot, with_method, write_json
@@ -90,7 +90,7 @@ def main(a) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    threads = a.threads if a.threads > 0 else (os.cpu_count() or 1)
+    threads = thread_count(a.threads)
     print(f"threads: {threads}", flush=True)
     for f in files:
         name = f.stem
