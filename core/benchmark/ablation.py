@@ -41,8 +41,7 @@ from .synthetic import prepare
 
 SCENES = ("line", "kitti", "mixed")
 # label: (method, virtual cameras, GESFM's essential constraints, collinear triplets averaged too, ADMM iteration cap)
-VC = ("vc", "on", "spectral", "auto", None)
-METHODS = {"R4": ("r4", "auto", "spectral", "auto", None), "VC": VC,
+METHODS = {"R4": ("r4", "auto", "spectral", "auto", None), "VC": ("vc", "on", "spectral", "auto", None),
            "VC, no virtual cameras": ("vc", "off", "spectral", "auto", None),
            # no ADMM iteration: the recovery and stitching of VC's cover on the measured blocks, which is what
            # the averaging is measured against
