@@ -133,7 +133,8 @@ class SettingsPanel(QWidget):
         self.resection = QCheckBox("Register left-over images")
         self.resection.setChecked(d.resection)
         self.resection.setToolTip("After the first BA round, register the images that no triplet placed from the "
-                                  "model's points (P3P RANSAC, at least 30 inliers), and leave out a model whose "
+                                  "model's points (P3P RANSAC, at least 30 inliers) or, seeing fewer, on a verified "
+                                  "pair with a registered image (at least 5 points), and leave out a model whose "
                                   "cameras all joined a larger one.")
         self.seed = QSpinBox(minimum=0, maximum=2 ** 31 - 1, value=d.seed)
         self.seed.setToolTip("Random seed for RANSAC and sampling: a run is deterministic for a given seed.")

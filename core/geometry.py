@@ -132,3 +132,14 @@ def through_lens(xy: np.ndarray, K: np.ndarray, k: float, distort: bool) -> np.n
     f, c = 0.5 * (K[0, 0] + K[1, 1]), K[:2, 2]
     x = (xy - c) / f
     return (radial_distort(x, k) if distort else radial_undistort(x, k)) * f + c
+
+
+def sampson(T: np.ndarray, xi: np.ndarray, xj: np.ndarray) -> np.ndarray:
+    """Sampson distances of correspondences (k, 2) under x_i^T T x_j = 0."""
+    hi = np.c_[xi, np.ones(len(xi))]
+    hj = np.c_[xj, np.ones(len(xj))]
+    Tx = hj @ T.T
+    Ttx = hi @ T
+    num = np.einsum("ki,ki->k", hi, Tx)
+    den = np.sqrt(Tx[:, 0] ** 2 + Tx[:, 1] ** 2 + Ttx[:, 0] ** 2 + Ttx[:, 1] ** 2)
+    return num / np.maximum(den, 1e-300)

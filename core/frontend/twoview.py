@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from ..geometry import rotation_about, skew
+from ..geometry import rotation_about, sampson, skew
 
 # Matches refined on, in inlier thresholds from the robust model: wide against the noise (the threshold
 # is 2-3 of its deviations) and the model's own error, so that the start does not choose its support;
@@ -42,17 +42,6 @@ REFINE_GATE = 4.0
 
 def _normalise(x: np.ndarray, K: np.ndarray) -> np.ndarray:
     return (x - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])
-
-
-def sampson(T: np.ndarray, xi: np.ndarray, xj: np.ndarray) -> np.ndarray:
-    """Sampson distances of correspondences (k, 2) under x_i^T T x_j = 0."""
-    hi = np.c_[xi, np.ones(len(xi))]
-    hj = np.c_[xj, np.ones(len(xj))]
-    Tx = hj @ T.T
-    Ttx = hi @ T
-    num = np.einsum("ki,ki->k", hi, Tx)
-    den = np.sqrt(Tx[:, 0] ** 2 + Tx[:, 1] ** 2 + Ttx[:, 0] ** 2 + Ttx[:, 1] ** 2)
-    return num / np.maximum(den, 1e-300)
 
 
 def _tangent(v: np.ndarray) -> np.ndarray:

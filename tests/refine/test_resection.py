@@ -11,7 +11,7 @@ from core.tracks import build_tracks
 from core.model import Model
 from core.pipeline import Inputs, PipelineOptions, refine
 from core.recovery.triangulate import to_euclidean, triangulate
-from core.refine.resection import MIN_INLIERS, register_remaining
+from core.refine.resection import MIN_INLIERS, MIN_INLIERS_PER_DOF, register_remaining
 from core.synthetic import MeasureOptions, SceneOptions, make_scene, measure
 
 
@@ -54,16 +54,79 @@ def test_noisy_resection_stays_within_the_noise():
     assert added == [3] and np.linalg.norm(model.C[3] - scene.C[3]) < 0.01 * spacing
 
 
+def _keeping(tracks, image: int, n: int):
+    """`tracks` with only the first n observations of `image`."""
+    mine = np.flatnonzero(tracks.image == image)
+    drop = np.zeros(len(tracks.image), bool)
+    drop[mine[n:]] = True
+    return type(tracks)(tracks.track[~drop], tracks.image[~drop], tracks.keypoint[~drop], tracks.xy[~drop],
+                        tracks.n_tracks)
+
+
+def _without_pairs(graph, image: int, but: int = 0):
+    """`graph` without the verified pairs of `image`, but for its first `but`."""
+    keep = ~np.any(graph.pairs == image, axis=1)
+    keep[np.flatnonzero(~keep)[:but]] = True
+    return replace(graph, pairs=graph.pairs[keep], inliers=[m for m, k in zip(graph.inliers, keep) if k],
+                   F=graph.F[keep], E=graph.E[keep])
+
+
 def test_an_image_that_sees_too_few_model_points_is_not_registered():
     scene, graph, tracks = _scene()
     registered = np.ones(scene.n_cameras, bool)
     registered[4] = False
-    # image 4 keeps only MIN_INLIERS - 1 of its observations
-    mine = np.flatnonzero(tracks.image == 4)
-    drop = np.zeros(len(tracks.image), bool)
-    drop[mine[MIN_INLIERS - 1:]] = True
-    few = type(tracks)(tracks.track[~drop], tracks.image[~drop], tracks.keypoint[~drop], tracks.xy[~drop], tracks.n_tracks)
+    # too few for P3P, and no verified pair to anchor it on
+    few = _keeping(tracks, 4, MIN_INLIERS - 1)
+    model, added = register_remaining(_true_model(scene, graph, few, registered), _without_pairs(graph, 4), few)
+    assert added == [] and not model.registered[4]
+    # with its pairs, too few even for the distance along one
+    few = _keeping(tracks, 4, MIN_INLIERS_PER_DOF - 1)
     model, added = register_remaining(_true_model(scene, graph, few, registered), graph, few)
+    assert added == [] and not model.registered[4]
+
+
+def test_an_image_that_sees_a_few_model_points_is_anchored_on_its_pair_exactly():
+    """Fewer points than P3P asks for: the pair's relative pose and those points place the image."""
+    scene, graph, tracks = _scene()
+    registered = np.ones(scene.n_cameras, bool)
+    registered[4] = False
+    few = _keeping(tracks, 4, 2 * MIN_INLIERS_PER_DOF)
+    model, added = register_remaining(_true_model(scene, graph, few, registered), graph, few)
+    assert added == [4]
+    assert np.abs(model.R[4] - scene.R[4]).max() < 1e-8
+    assert np.linalg.norm(model.C[4] - scene.C[4]) < 1e-8 * np.linalg.norm(scene.C[4] - scene.C[0])
+
+
+def test_a_noisy_anchored_image_stays_within_the_noise():
+    scene, graph, tracks = _scene(noise=0.5, seed=2)
+    registered = np.ones(scene.n_cameras, bool)
+    registered[5] = False
+    few = _keeping(tracks, 5, 2 * MIN_INLIERS_PER_DOF)
+    model, added = register_remaining(_true_model(scene, graph, few, registered), graph, few, seed=2)
+    spacing = np.median(np.linalg.norm(np.diff(scene.C, axis=0), axis=1))
+    assert added == [5] and np.linalg.norm(model.C[5] - scene.C[5]) < 0.02 * spacing
+
+
+def test_an_image_whose_pair_disagrees_with_its_points_is_not_anchored():
+    """Its points as a camera turned 1 degree would see them: they pull the pose off its only pair, which then
+    fits it far worse than the pair's own F does, and the image is left out rather than placed between the two."""
+    from core.geometry import rotation_about
+
+    scene, graph, tracks = _scene()
+    registered = np.ones(scene.n_cameras, bool)
+    registered[4] = False
+    few = _keeping(tracks, 4, 2 * MIN_INLIERS_PER_DOF)
+    one = _without_pairs(graph, 4, but=1)
+    model, added = register_remaining(_true_model(scene, graph, few, registered), one, few)
+    assert added == [4]  # as measured: placed
+    K = graph.K[4]
+    H = K @ rotation_about(np.array([0.0, 1.0, 0.0]), np.radians(1.0)) @ np.linalg.inv(K)
+    mine = few.image == 4
+    x = np.c_[few.xy[mine], np.ones(int(mine.sum()))] @ H.T
+    xy = few.xy.copy()
+    xy[mine] = x[:, :2] / x[:, 2:]
+    turned = type(few)(few.track, few.image, few.keypoint, xy, few.n_tracks)
+    model, added = register_remaining(_true_model(scene, graph, turned, registered), one, turned)
     assert added == [] and not model.registered[4]
 
 
