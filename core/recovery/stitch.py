@@ -140,15 +140,15 @@ def _group_sum(groups: np.ndarray, values: np.ndarray, ids: np.ndarray) -> np.nd
     return out
 
 
-def group_median(groups: np.ndarray, values: np.ndarray, ids: np.ndarray) -> np.ndarray:
-    """Per-group median of each column of values (k, d)."""
+def group_median(groups: np.ndarray, values: np.ndarray, ids: np.ndarray, lower: bool = False) -> np.ndarray:
+    """Per-group median of each column of values (k, d); with `lower`, the lower middle value of an even count."""
     pos = np.searchsorted(ids, groups)
     count = np.bincount(pos, minlength=len(ids))
     start = np.r_[0, np.cumsum(count)[:-1]]
     med = np.zeros((len(ids), values.shape[1]))
     for j in range(values.shape[1]):  # a loop over coordinates, not over cameras
         v = values[np.lexsort((values[:, j], pos)), j]
-        med[:, j] = 0.5 * (v[start + (count - 1) // 2] + v[start + count // 2])
+        med[:, j] = v[start + (count - 1) // 2] if lower else 0.5 * (v[start + (count - 1) // 2] + v[start + count // 2])
     return med
 
 

@@ -243,8 +243,10 @@ def cameras_against_pairs(model: Model, graph: ViewGraph, min_inliers: int,
 
     Only pairs with `min_inliers` verified matches count (the cover's rule for a pair whose tensor can be
     trusted: on the House track file, pairs of 7 to 11 matches were 26 to 79 degrees off a model within
-    0.36 px). A camera's disagreement is the median over its pairs with another registered camera, so one
-    wrong neighbour (or one wrong pair) does not condemn it.
+    0.36 px). A camera's disagreement is the lower median over its pairs with another registered camera: it is
+    condemned only when more than half of them disagree, so one wrong neighbour (or one wrong pair) does not
+    condemn it, even of two (the temple ring's templeSR0003: 1 degree off its pair of 88 matches, 44 off its
+    pair of 19, which alone had made the median 23).
     """
     reg = model.registered
     none = np.zeros(model.n_images, bool)
@@ -266,7 +268,7 @@ def cameras_against_pairs(model: Model, graph: ViewGraph, min_inliers: int,
     cam = np.r_[i, j]
     seen = np.unique(cam)
     median = np.zeros(model.n_images)  # a camera without such pairs is not judged
-    median[seen] = group_median(cam, np.r_[off, off][:, None], seen)[:, 0]
+    median[seen] = group_median(cam, np.r_[off, off][:, None], seen, lower=True)[:, 0]
     return reg & (median > max_deg)
 
 

@@ -84,3 +84,35 @@ def test_a_camera_that_its_own_pairs_contradict_is_not_registered():
     R[3] = rotation_about(np.array([0.0, 1.0, 0.0]), np.radians(40.0)) @ R[3]
     turned = replace(m, R=R, P=projection_from_pose(m.K, R, m.C))
     assert np.flatnonzero(cameras_against_pairs(turned, graph, 15)).tolist() == [3]
+
+
+def test_one_wrong_pair_of_two_does_not_condemn_a_camera():
+    """A camera is judged by most of its pairs: with two, one that is wrong (the temple ring's templeSR0003,
+    44 degrees off its pair of 19 matches, 1 degree off its pair of 88) does not condemn it; two do."""
+    from core.geometry import fundamental_from_cameras, rotation_about
+    from core.refine.filtering import cameras_against_pairs
+    from core.synthetic import MeasureOptions, measure
+
+    m = _model(1500)
+    scene = make_scene(SceneOptions(layout="kitti", n_cameras=8, n_points=1500, seed=0))
+    graph = measure(scene, MeasureOptions(noise_px=0.0, outlier_fraction=0.0, calibrated=True, seed=0))
+    of_3 = np.flatnonzero(np.any(graph.pairs == 3, axis=1))
+    keep = ~np.any(graph.pairs == 3, axis=1)
+    keep[of_3[:2]] = True
+    graph = replace(graph, pairs=graph.pairs[keep], inliers=[x for x, k in zip(graph.inliers, keep) if k],
+                    F=graph.F[keep], E=graph.E[keep])
+    two = np.flatnonzero(np.any(graph.pairs == 3, axis=1))
+    R = m.R.copy()
+    R[3] = rotation_about(np.array([0.0, 1.0, 0.0]), np.radians(40.0)) @ R[3]
+    P_turned = projection_from_pose(m.K, R, m.C)
+
+    def with_wrong(pairs):
+        F = graph.F.copy()
+        for p in pairs:
+            a, b = graph.pairs[p]
+            F[p] = fundamental_from_cameras(P_turned[a], P_turned[b])
+        return replace(graph, F=F)
+
+    assert len(two) == 2 and not cameras_against_pairs(m, graph, 15).any()
+    assert not cameras_against_pairs(m, with_wrong(two[:1]), 15)[3]
+    assert cameras_against_pairs(m, with_wrong(two), 15)[3]
