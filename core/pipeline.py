@@ -615,7 +615,10 @@ def _upgrade(m: Model, options: PipelineOptions, cancel, progress=None, input_tr
     Pm[reg] = projection_from_pose(K[reg], up.R[reg], up.C[reg])
     Xh, _ = triangulate(Pm, m.tracks, reg)
     pts = to_euclidean(Xh)
-    good = np.all(np.isfinite(pts), axis=1)
+    # a track left with one registered view (the others misfit or not upgraded) has no point: its solve
+    # returns that camera's centre, which projects to nothing (the temple ring, COLMAP's SIFT, seed 3)
+    views = np.bincount(m.tracks.track[reg[m.tracks.image]], minlength=m.tracks.n_tracks)
+    good = np.all(np.isfinite(pts), axis=1) & (views >= 2)
     t = m.tracks.select(good)
     colors = None if m.colors is None else m.colors[good]
     focal = {"focal_px": float(np.median(K[reg, 0, 0])), "unplaced": int(up.info.get("unplaced", 0)),

@@ -190,3 +190,26 @@ def test_a_camera_that_does_not_fit_its_points_waits_out_the_self_calibration_fo
     assert m.registered.all() and m.info["resected"] == [3]
     np.testing.assert_allclose(m.K[:, 0, 0], scene.K[:, 0, 0], rtol=1e-6)  # the seven alone fix the focal length
     assert m.mean_reprojection_error() < 1e-6
+
+
+def test_the_upgrade_gives_no_point_to_a_track_left_with_one_camera():
+    """A track seen by a misfit camera and one other has no point once the misfit waits out the upgrade: a
+    one-view solve returns that camera's centre, which projects to nothing and set BA's error to NaN."""
+    from core.pipeline import _upgrade
+
+    scene = make_scene(SceneOptions(layout="mixed", n_cameras=8, n_points=800, seed=0))
+    graph = measure(scene, MeasureOptions(calibrated=False, exact=True, seed=0))
+    tracks = build_tracks(graph)
+    pair = np.flatnonzero(np.bincount(tracks.track[np.isin(tracks.image, [3, 5])], minlength=tracks.n_tracks) == 2)
+    keep = ~np.isin(tracks.track, pair[:20]) | np.isin(tracks.image, [3, 5])  # 20 tracks seen by 3 and 5 only
+    tracks = tracks.observations(keep)
+    P = scene.P.copy()
+    everyone = np.ones(scene.n_cameras, bool)
+    X = to_euclidean(triangulate(P, tracks, everyone)[0])
+    P[3] += 0.02 * np.linalg.norm(P[3]) * np.random.default_rng(0).normal(size=(3, 4))
+    model = Model(list(graph.names), graph.sizes.copy(), everyone, P, X, tracks, metric=False)
+    m = _upgrade(model, PipelineOptions(bundle_adjustment=False), cancel=None)
+    assert m.info["metric_upgrade"]["misfit"] == [graph.names[3]] and not m.registered[3]
+    views = np.bincount(m.tracks.track[m.registered[m.tracks.image]], minlength=m.tracks.n_tracks)
+    assert views.min() >= 2
+    assert m.mean_reprojection_error() < 1e-6
