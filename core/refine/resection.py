@@ -45,6 +45,7 @@ MIN_INLIER_RATIO = 0.25  # COLMAP's abs_pose_min_inlier_ratio
 PAIR_FIT_FACTOR = 2.0  # an anchored image's pair may fit it at most this much worse than the pair's own F
 PAIR_FIT_FLOOR_PX = 1e-3  # far below any measurement's noise: exact data is not held to its rounding
 MAX_ERROR_PX = 4.0  # the threshold the model's own observations are held to (refine.filtering)
+MAX_DISTANCES = 256  # candidate distances an anchored image's points vote on, spread over their range
 
 
 def register_remaining(model: Model, graph: ViewGraph, tracks: Tracks, seed: int = 0) -> tuple[Model, list[int]]:
@@ -169,7 +170,8 @@ def _anchored_pose(model: Model, graph: ViewGraph, j: int, X: np.ndarray, xy: np
         b = np.cross(Rj @ d, u)
         with np.errstate(divide="ignore", invalid="ignore"):
             s = np.einsum("ij,ij->i", a, b) / np.einsum("ij,ij->i", b, b)  # each point's distance
-        s = s[np.isfinite(s) & (s > 0)]
+        s = np.sort(s[np.isfinite(s) & (s > 0)])
+        s = s[np.linspace(0, len(s) - 1, min(len(s), MAX_DISTANCES)).astype(int)]  # votes cost points x distances
         if len(s):
             votes = np.sum(_point_errors(Rj, model.C[i] + s[:, None] * d, X, xy, K) <= MAX_ERROR_PX, axis=1)
             c = int(np.argmax(votes))
