@@ -208,6 +208,7 @@ class Result:
                         "cameras_from": m.info.get("cameras_from"),
                         "resolve_shape_change": m.info.get("resolve_shape_change"),
                         "resected": [m.names[i] for i in m.info.get("resected", [])],
+                        "anchored": [m.names[i] for i in m.info.get("anchored", [])],
                         **_focal_info(m)}
                        for m in self.models],
             "unregistered": [g.names[i] for i in np.flatnonzero(~registered_images(self.models, g.n_images))],
@@ -560,11 +561,14 @@ def refine(models: list[Model], options: PipelineOptions, progress=None, cancel=
 
 
 def _resect(m: Model, inputs: Inputs, options: PipelineOptions, name: str) -> Model:
-    """`m` with the images its points place (`refine.resection`), which its info lists under "resected"."""
+    """`m` with the images its points place (`refine.resection`), which its info lists under "resected" (and,
+    those a verified pair placed, under "anchored")."""
     grown, added = register_remaining(m, inputs.graph, inputs.tracks, options.seed)
     if not added:
         return m
-    log.info("%s: %d image(s) registered from the model's points: %s", name, len(added),
+    on_pair = len(grown.info.get("anchored", [])) - len(m.info.get("anchored", []))
+    log.info("%s: %d image(s) registered from the model's points%s: %s", name, len(added),
+             f" ({on_pair} of them anchored on a verified pair)" if on_pair else "",
              ", ".join(m.names[i] for i in added[:8]) + (" ..." if len(added) > 8 else ""))
     return replace(grown, info=dict(grown.info, resected=list(m.info.get("resected", [])) + added))
 

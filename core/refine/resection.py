@@ -27,6 +27,8 @@ all 16 are registered.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 
@@ -52,7 +54,8 @@ def register_remaining(model: Model, graph: ViewGraph, tracks: Tracks, seed: int
     """`model` with every image that resection could add, and those images (in the order they were added).
 
     `tracks` are all the input's tracks (pixels as measured), of which the model's are a part. A model
-    that is not metric, or has no image to add, is returned as it is.
+    that is not metric, or has no image to add, is returned as it is. The model's info lists under
+    "anchored" the images that a verified pair placed (the others P3P placed).
     """
     if not model.metric or model.registered.all() or tracks.n_tracks == 0:
         return model, []
@@ -67,6 +70,9 @@ def register_remaining(model: Model, graph: ViewGraph, tracks: Tracks, seed: int
             break
         added += [j for j, *_ in new]
         model = _with_cameras(model, new, graph, tracks)
+        anchored = [j for j, *_, on_pair in new if on_pair]
+        if anchored:
+            model = replace(model, info=dict(model.info, anchored=list(model.info.get("anchored", [])) + anchored))
         g_of_track = _global_ids(model.tracks, tracks)
     return model, added
 
@@ -112,8 +118,8 @@ def _radial(model: Model, j: int) -> float | None:
 
 
 def _resect_round(model: Model, graph: ViewGraph, tracks: Tracks, X: np.ndarray, seed: int) -> list[tuple]:
-    """(image, R, C, K, lens term or None) of each unregistered image that resection accepts, from the points X
-    (per global track): by P3P where it sees enough of them, else anchored on a verified pair."""
+    """(image, R, C, K, lens term or None, anchored) of each unregistered image that resection accepts, from the
+    points X (per global track): by P3P where it sees enough of them, else anchored on a verified pair."""
     seen = ~model.registered[tracks.image] & np.all(np.isfinite(X[tracks.track]), axis=1)
     counts = np.bincount(tracks.image[seen], minlength=model.n_images)
     candidates = np.flatnonzero(counts >= MIN_INLIERS_PER_DOF)
@@ -129,11 +135,12 @@ def _resect_round(model: Model, graph: ViewGraph, tracks: Tracks, X: np.ndarray,
         good = np.all(np.isfinite(xy), axis=1)
         need = max(MIN_INLIERS, MIN_INLIER_RATIO * good.sum())
         pose = _absolute_pose(pts[good], xy[good], K, seed) if good.sum() >= MIN_INLIERS else None
-        if pose is None or pose[2] < need:
+        on_pair = pose is None or pose[2] < need
+        if on_pair:
             pose = _anchored_pose(model, graph, j, pts[good], xy[good], K, k)
             need = max(MIN_INLIERS_PER_DOF, MIN_INLIER_RATIO * good.sum())
         if pose is not None and pose[2] >= need:
-            out.append((int(j), pose[0], pose[1], K, k))
+            out.append((int(j), pose[0], pose[1], K, k, on_pair))
     return out
 
 
@@ -283,7 +290,7 @@ def _with_cameras(model: Model, new: list, graph: ViewGraph, tracks: Tracks) -> 
     R, C, P = model.R.copy(), model.C.copy(), model.P.copy()
     info = dict(model.info)
     radial = None if info.get("radial") is None else np.asarray(info["radial"], float).copy()
-    for j, Rj, Cj, Kj, kj in new:
+    for j, Rj, Cj, Kj, kj, _ in new:
         K[j] = Kj
         if radial is not None:
             radial[j] = kj

@@ -38,7 +38,7 @@ def test_a_left_out_camera_is_registered_exactly():
     registered = np.ones(scene.n_cameras, bool)
     registered[[2, 5]] = False
     model, added = register_remaining(_true_model(scene, graph, tracks, registered), graph, tracks)
-    assert sorted(added) == [2, 5] and model.registered.all()
+    assert sorted(added) == [2, 5] and model.registered.all() and "anchored" not in model.info  # P3P placed them
     for j in (2, 5):
         assert np.abs(model.R[j] - scene.R[j]).max() < 1e-8
         assert np.linalg.norm(model.C[j] - scene.C[j]) < 1e-8 * np.linalg.norm(scene.C[j] - scene.C[0])
@@ -92,7 +92,7 @@ def test_an_image_that_sees_a_few_model_points_is_anchored_on_its_pair_exactly()
     registered[4] = False
     few = _keeping(tracks, 4, 2 * MIN_INLIERS_PER_DOF)
     model, added = register_remaining(_true_model(scene, graph, few, registered), graph, few)
-    assert added == [4]
+    assert added == [4] and model.info["anchored"] == [4]
     assert np.abs(model.R[4] - scene.R[4]).max() < 1e-8
     assert np.linalg.norm(model.C[4] - scene.C[4]) < 1e-8 * np.linalg.norm(scene.C[4] - scene.C[0])
 
