@@ -51,6 +51,18 @@ def camera_roles(result) -> list[str]:
     return ["unregistered" if not reg[i] else "collinear" if col[i] else "normal" for i in range(n)]
 
 
+def placements(result) -> list[str]:
+    """How each image's camera was placed: 'triplets', 'points' (resected by P3P), 'pair' (anchored on a verified
+    pair, `refine.resection`) or '' (not registered), from the model that registered it."""
+    which = model_index_of_cameras(result)
+    out = []
+    for i, k in enumerate(which):
+        info = result.models[k].info if k >= 0 else {}
+        out.append("" if k < 0 else "pair" if i in info.get("anchored", []) else
+                   "points" if i in info.get("resected", []) else "triplets")
+    return out
+
+
 def model_index_of_cameras(result) -> np.ndarray:
     """(n,) index of the model that registered each image, -1 if none."""
     out = -np.ones(result.inputs.graph.n_images, int)

@@ -125,3 +125,17 @@ def test_the_app_uses_only_core_s_public_face():
                 if mod not in whole and a.name not in options_only.get(mod, ()):
                     wrong.append(f"{f.name}: from {node.module} import {a.name}")
     assert not wrong, wrong
+
+
+def test_placements_say_how_each_camera_was_placed(mixed):
+    """Triplets by default; the images a model's info lists as resected or anchored, by those; '' unregistered."""
+    from dataclasses import replace
+
+    r = mixed
+    assert explain.placements(r) == ["triplets" if reg else "" for reg in explain.registered(r)]
+    m = r.models[0]
+    reg = np.flatnonzero(m.registered)
+    moved = replace(r, models=[replace(m, info=dict(m.info, resected=[int(reg[0]), int(reg[1])],
+                                                     anchored=[int(reg[1])])), *r.models[1:]])
+    placed = explain.placements(moved)
+    assert placed[reg[0]] == "points" and placed[reg[1]] == "pair" and placed[reg[2]] == "triplets"

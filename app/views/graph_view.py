@@ -201,12 +201,15 @@ class GraphView(QWidget):
             self.edges[p] = e
         degree = np.bincount(g.pairs.ravel(), minlength=n) if len(g.pairs) else np.zeros(n, int)
         reg = explain.registered(r)
+        placed = explain.placements(r)
         labels = short_names(g.names)
         for i in range(n):
             role = roles[i]
-            tip = (f"<b>{g.names[i]}</b><br>{len(g.keypoints[i]):,} keypoints, {degree[i]} verified pairs<br>"
+            tip = (f"<b>{g.names[i]}</b><br>{len(g.keypoints[i]):,} keypoints, {degree[i]} verified pair{'' if degree[i] == 1 else 's'}<br>"
                    + {"collinear": "in a collinear triplet", "normal": "registered",
                       "unregistered": "not registered"}[role]
+                   + {"points": ", placed from the model's points (P3P)",
+                      "pair": ", anchored on a verified pair and the model's points"}.get(placed[i], "")
                    + "<br><i>click to select</i>")
             node = NodeItem(i, 9.0, style.ROLE[role], labels[i], tooltip=tip)
             node.place_label("left" if vertical else "below")
