@@ -161,8 +161,8 @@ def _anchored_pose(model: Model, graph: ViewGraph, j: int, X: np.ndarray, xy: np
     F, which has more freedom and should fit only a little better. Then the points and
     the pair disagree, and one of them is wrong. On the castle, 100_7110's only pair
     (32 matches, 0.19 px under its F) went to 1.05 px, 5.5 times, and the pose was
-    6 degrees from where COLMAP's SIFT and GLOMAP put it; the five anchored temple images
-    that were kept stayed within 1.4 times.
+    6.3 degrees from where Linea with COLMAP's SIFT puts it (1.3 from GLOMAP's); the
+    temple images anchored and kept stayed within 1.4 times.
     """
     u = np.c_[xy, np.ones(len(xy))] @ np.linalg.inv(K).T  # j's rays, in its own frame
     starts, pairs = [], []
@@ -173,6 +173,7 @@ def _anchored_pose(model: Model, graph: ViewGraph, j: int, X: np.ndarray, xy: np
             continue
         Rj, d, n_i, n_j, own_fit = pose
         pairs.append((model.R[i], model.C[i], n_i, n_j))
+        # the ray u of a point X seen from C_i + s d: (R_j (X - C_i) - s R_j d) x u = 0, solved for s
         a = np.cross((X - model.C[i]) @ Rj.T, u)
         b = np.cross(Rj @ d, u)
         with np.errstate(divide="ignore", invalid="ignore"):
