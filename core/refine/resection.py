@@ -191,7 +191,12 @@ def _anchored_pose(model: Model, graph: ViewGraph, j: int, X: np.ndarray, xy: np
     fit = float(np.median(np.abs(sampson(_essential(R_i, C_i, R, C), n_i, n_j)))) * 0.5 * (K[0, 0] + K[1, 1])
     if fit > PAIR_FIT_FACTOR * max(own_fit, PAIR_FIT_FLOOR_PX):  # the points pulled j off its own pair
         return None
-    return R, C, int(np.sum(_point_errors(R, C[None], X, xy, K)[0] <= MAX_ERROR_PX))
+    return R, C, _inliers(R, C, X, xy, K)
+
+
+def _inliers(R: np.ndarray, C: np.ndarray, X: np.ndarray, xy: np.ndarray, K: np.ndarray) -> int:
+    """How many of the points reproject within MAX_ERROR_PX, in front of the camera (R, C)."""
+    return int(np.sum(_point_errors(R, C[None], X, xy, K)[0] <= MAX_ERROR_PX))
 
 
 def _point_errors(R: np.ndarray, C: np.ndarray, X: np.ndarray, xy: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -276,12 +281,8 @@ def _absolute_pose(X: np.ndarray, xy: np.ndarray, K: np.ndarray, seed: int):
     rvec, tvec = cv2.solvePnPRefineLM(X[inl], xy[inl], K, None, rvec, tvec,
                                       criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-15))
     R = cv2.Rodrigues(rvec)[0]
-    t = tvec[:, 0]
-    proj = (X @ R.T + t) @ K.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        err = np.linalg.norm(proj[:, :2] / proj[:, 2:] - xy, axis=1)
-    inliers = int(np.sum((err <= MAX_ERROR_PX) & (proj[:, 2] > 0)))
-    return R, -R.T @ t, inliers
+    C = -R.T @ tvec[:, 0]
+    return R, C, _inliers(R, C, X, xy, K)
 
 
 def _with_cameras(model: Model, new: list, graph: ViewGraph, tracks: Tracks) -> Model:

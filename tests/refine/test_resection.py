@@ -54,6 +54,15 @@ def test_noisy_resection_stays_within_the_noise():
     assert added == [3] and np.linalg.norm(model.C[3] - scene.C[3]) < 0.01 * spacing
 
 
+def _one_left_out(image: int, n: int, noise=0.0, seed=0):
+    """A scene, its graph, its tracks with only the first n observations of `image`, and every image registered
+    but that one."""
+    scene, graph, tracks = _scene(noise=noise, seed=seed)
+    registered = np.ones(scene.n_cameras, bool)
+    registered[image] = False
+    return scene, graph, _keeping(tracks, image, n), registered
+
+
 def _keeping(tracks, image: int, n: int):
     """`tracks` with only the first n observations of `image`."""
     mine = np.flatnonzero(tracks.image == image)
@@ -72,25 +81,19 @@ def _without_pairs(graph, image: int, but: int = 0):
 
 
 def test_an_image_that_sees_too_few_model_points_is_not_registered():
-    scene, graph, tracks = _scene()
-    registered = np.ones(scene.n_cameras, bool)
-    registered[4] = False
     # too few for P3P, and no verified pair to anchor it on
-    few = _keeping(tracks, 4, MIN_INLIERS - 1)
+    scene, graph, few, registered = _one_left_out(4, MIN_INLIERS - 1)
     model, added = register_remaining(_true_model(scene, graph, few, registered), _without_pairs(graph, 4), few)
     assert added == [] and not model.registered[4]
     # with its pairs, too few even for the distance along one
-    few = _keeping(tracks, 4, MIN_INLIERS_PER_DOF - 1)
+    scene, graph, few, registered = _one_left_out(4, MIN_INLIERS_PER_DOF - 1)
     model, added = register_remaining(_true_model(scene, graph, few, registered), graph, few)
     assert added == [] and not model.registered[4]
 
 
 def test_an_image_that_sees_a_few_model_points_is_anchored_on_its_pair_exactly():
     """Fewer points than P3P asks for: the pair's relative pose and those points place the image."""
-    scene, graph, tracks = _scene()
-    registered = np.ones(scene.n_cameras, bool)
-    registered[4] = False
-    few = _keeping(tracks, 4, 2 * MIN_INLIERS_PER_DOF)
+    scene, graph, few, registered = _one_left_out(4, 2 * MIN_INLIERS_PER_DOF)
     model, added = register_remaining(_true_model(scene, graph, few, registered), graph, few)
     assert added == [4] and model.info["anchored"] == [4]
     assert np.abs(model.R[4] - scene.R[4]).max() < 1e-8
@@ -98,10 +101,7 @@ def test_an_image_that_sees_a_few_model_points_is_anchored_on_its_pair_exactly()
 
 
 def test_a_noisy_anchored_image_stays_within_the_noise():
-    scene, graph, tracks = _scene(noise=0.5, seed=2)
-    registered = np.ones(scene.n_cameras, bool)
-    registered[5] = False
-    few = _keeping(tracks, 5, 2 * MIN_INLIERS_PER_DOF)
+    scene, graph, few, registered = _one_left_out(5, 2 * MIN_INLIERS_PER_DOF, noise=0.5, seed=2)
     model, added = register_remaining(_true_model(scene, graph, few, registered), graph, few, seed=2)
     spacing = np.median(np.linalg.norm(np.diff(scene.C, axis=0), axis=1))
     assert added == [5] and np.linalg.norm(model.C[5] - scene.C[5]) < 0.02 * spacing
@@ -112,10 +112,7 @@ def test_an_image_whose_pair_disagrees_with_its_points_is_not_anchored():
     fits it far worse than the pair's own F does, and the image is left out rather than placed between the two."""
     from core.geometry import rotation_about
 
-    scene, graph, tracks = _scene()
-    registered = np.ones(scene.n_cameras, bool)
-    registered[4] = False
-    few = _keeping(tracks, 4, 2 * MIN_INLIERS_PER_DOF)
+    scene, graph, few, registered = _one_left_out(4, 2 * MIN_INLIERS_PER_DOF)
     one = _without_pairs(graph, 4, but=1)
     model, added = register_remaining(_true_model(scene, graph, few, registered), one, few)
     assert added == [4]  # as measured: placed
